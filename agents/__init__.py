@@ -1,0 +1,1 @@
+"""Learned followers, evaluation, reports and the ``auvform`` command line."""

@@ -1,0 +1,74 @@
+"""Eq. 1 (kinematics) and Eq. 2 (dynamics) of the horizontal-plane AUV, and RK4.
+
+Every function is pure and written on scalar components, so it broadcasts over numpy arrays
+of any batch shape and is also compiled into the integration kernels (see ``_jit``).
+State of one vehicle: pose eta = (x, y, phi) in the earth frame (m, m, rad) and body
+velocities nu = (u, v, r) (surge m/s, sway m/s, yaw rate rad/s); input tau = (F_u, F_v, tau_r)
+(N, N, N m). ``c`` is the 9-vector of ``VehicleParams.coefficients()``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import jitable
+
+
+@jitable
+def kinematics(phi, u, v, r):
+    """Eq. 1: earth-frame pose rates (x_dot, y_dot, phi_dot) from body velocities."""
+    c = np.cos(phi)
+    s = np.sin(phi)
+    return u * c - v * s, u * s + v * c, r
+
+
+@jitable
+def body_accel(u, v, r, fu, fv, tr, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
+    """Eq. 2: nu_dot = A nu + B (vr, ur, uv) + D (u|u|, v|v|, r|r|) + H tau.
+
+    With Table I read as magnitudes (ERRATA row 2): A = -diag(X_u, Y_v, N_r)/M,
+    B = diag(m22/m11, -m11/m22, (m11-m22)/m33), D = -diag(X_u|u|, Y_v|v|, N_r|r|)/M,
+    H = M^-1. B conserves the kinetic energy (m11 u^2 + m22 v^2 + m33 r^2)/2; A, D dissipate it.
+    """
+    du = (-xu * u + m22 * v * r - xuu * u * np.abs(u) + fu) / m11
+    dv = (-yv * v - m11 * u * r - yvv * v * np.abs(v) + fv) / m22
+    dr = (-nr * r + (m11 - m22) * u * v - nrr * r * np.abs(r) + tr) / m33
+    return du, dv, dr
+
+
+def wrap_angle(a):
+    """Wrap to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+jit_wrap_angle = jitable(wrap_angle)
+
+
+def plant_rhs(state, tau, c, current=(0.0, 0.0)):
+    """Eq. 1-2 on batched arrays: state (..., 6) = (x, y, phi, u, v, r), tau (..., 3), c (..., 9).
+
+    ``current`` is a steady, irrotational earth-frame water velocity (m/s); the body velocities
+    are relative to the water, so the current only adds to Eq. 1 (Fossen 2011, Sec. 10.3).
+    """
+    x, y, phi, u, v, r = np.moveaxis(np.asarray(state, float), -1, 0)
+    c = np.moveaxis(np.broadcast_to(c, np.shape(state)[:-1] + (9,)), -1, 0)
+    tau = np.moveaxis(np.asarray(tau, float), -1, 0)
+    xd, yd, pd = kinematics(phi, u, v, r)
+    du, dv, dr = body_accel(u, v, r, tau[0], tau[1], tau[2], *c)
+    return np.stack([xd + current[0], yd + current[1], pd, du, dv, dr], axis=-1)
+
+
+def rk4_step(f, t, y, dt):
+    """Classic fixed-step RK4 for y' = f(t, y); y may have any shape."""
+    k1 = f(t, y)
+    k2 = f(t + 0.5 * dt, y + 0.5 * dt * k1)
+    k3 = f(t + 0.5 * dt, y + 0.5 * dt * k2)
+    k4 = f(t + dt, y + dt * k3)
+    return y + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def kinetic_energy(state, c):
+    """(m11 u^2 + m22 v^2 + m33 r^2)/2 (J) for state (..., 6)."""
+    state = np.asarray(state)
+    c = np.asarray(c)
+    return 0.5 * np.sum(c[..., :3] * state[..., 3:6] ** 2, axis=-1)

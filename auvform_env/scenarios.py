@@ -1,0 +1,337 @@
+"""Every Section 6 case as a frozen :class:`Scenario`, in one registry.
+
+A scenario fixes everything a follower cannot choose: the reference path, the slots, the
+initial conditions (explicit numbers, all from rest unless stated), disturbances, parameter
+changes, current, actuator limits and duration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .params import LIMITS, Gains, VehicleParams
+from .references import Path, RadialPath, circle, four_corner, sine, three_corner
+
+PI = math.pi
+COEFF_NAMES = ("m11", "m22", "m33", "X_u", "Y_v", "N_r", "X_uu", "Y_vv", "N_rr")
+
+
+@dataclass(frozen=True)
+class Slot:
+    """A follower's desired place: distance rho_d (m) and bearing phi_d = phibar + omega_s t - kappa phi.
+
+    kappa = 0: fixed in the leader frame; kappa = 1: Formation 3's phibar - theta_r (fixed in
+    the earth frame). omega_s (rad/s) spins the slot.
+    """
+
+    rho_d: float
+    phibar: float
+    kappa: float = 0.0
+    omega_s: float = 0.0
+
+    def __post_init__(self):
+        for f in ("rho_d", "phibar", "kappa", "omega_s"):
+            if not math.isfinite(getattr(self, f)):
+                raise ValueError(f"Slot.{f} must be finite, got {getattr(self, f)!r}")
+        if self.rho_d <= 0:
+            raise ValueError(f"Slot.rho_d must be > 0 (m), got {self.rho_d!r}")
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """Additive force on every vehicle, (F_u, F_v, tau_r) in N, N, N m, for t0 <= t < t1."""
+
+    t0: float
+    t1: float
+    force: tuple = (0.0, 0.0, 0.0)
+
+    def row(self):
+        return [self.t0, self.t1, *self.force]
+
+
+@dataclass(frozen=True)
+class ParamChange:
+    """Plant-only multiplicative change of Eq. 2 coefficients for t0 <= t < t1.
+
+    factors: mapping name -> factor, names from :data:`COEFF_NAMES`. Controllers keep the
+    nominal values (the Section 6 case: m11, m22, m33 times 16 for 15 <= t < 30 s).
+    """
+
+    t0: float
+    t1: float
+    factors: tuple = ()  # ((name, factor), ...)
+
+    def __post_init__(self):
+        for name, fac in self.factors:
+            if name not in COEFF_NAMES:
+                raise ValueError(f"ParamChange factor name must be one of {COEFF_NAMES}, got {name!r}")
+            if not (math.isfinite(fac) and fac > 0):
+                raise ValueError(f"ParamChange factor for {name} must be > 0, got {fac!r}")
+
+    def row(self):
+        f = dict(self.factors)
+        return [self.t0, self.t1, *(f.get(n, 1.0) for n in COEFF_NAMES)]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    path: Path
+    slots: tuple
+    leader0: tuple  # (x, y, phi, u, v, r) at t = 0
+    followers0: tuple  # one (x, y, phi, u, v, r) per slot
+    duration: float = 60.0  # s
+    disturbances: tuple = ()
+    param_changes: tuple = ()
+    current: tuple = (0.0, 0.0)  # earth-frame water velocity (m/s)
+    limits: str = "none"
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    gains: Gains = field(default_factory=Gains)
+    figure: str = ""  # the paper figure it reproduces
+
+    def __post_init__(self):
+        if not self.slots:
+            raise ValueError("Scenario.slots must hold at least one Slot")
+        if len(self.followers0) != len(self.slots):
+            raise ValueError(
+                f"Scenario.followers0 must hold one state per slot ({len(self.slots)}), got {len(self.followers0)}"
+            )
+        for fname, states in (("leader0", [self.leader0]), ("followers0", self.followers0)):
+            for s in states:
+                arr = np.asarray(s, dtype=float)
+                if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+                    raise ValueError(
+                        f"Scenario.{fname} entries must be 6 finite numbers (x, y, phi, u, v, r), got {s!r}"
+                    )
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"Scenario.duration must be > 0 (s), got {self.duration!r}")
+        if self.limits not in LIMITS:
+            raise ValueError(f"Scenario.limits must be one of {sorted(LIMITS)}, got {self.limits!r}")
+        if len(self.current) != 2 or not all(math.isfinite(c) for c in self.current):
+            raise ValueError(f"Scenario.current must be two finite numbers (m/s), got {self.current!r}")
+
+    @property
+    def n_followers(self) -> int:
+        return len(self.slots)
+
+    def with_options(self, **changes) -> Scenario:
+        allowed = sorted(f for f in self.__dataclass_fields__)
+        for key in changes:
+            if key not in allowed:
+                raise ValueError(f"unknown scenario option {key!r}; allowed: {allowed}")
+        return replace(self, **changes)
+
+    def summary(self) -> dict:
+        return {
+            "name": self.name,
+            "path": self.path.name,
+            "n_followers": self.n_followers,
+            "description": self.description,
+            "figure": self.figure,
+            "duration_s": self.duration,
+            "slots": [[s.rho_d, s.phibar, s.kappa, s.omega_s] for s in self.slots],
+            "leader0": list(self.leader0),
+            "followers0": [list(f) for f in self.followers0],
+            "disturbances": [d.row() for d in self.disturbances],
+            "param_changes": [p.row() for p in self.param_changes],
+            "current": list(self.current),
+            "limits": self.limits,
+        }
+
+
+def _start(path: Path):
+    x, y, phi = path.reference(np.array(0.0))[:3]
+    return float(x), float(y), float(phi)
+
+
+def _follower_at(leader, slot: Slot, offset, heading, a=0.5):
+    """A follower at rest whose control point C_i sits ``offset`` (m, earth frame) off its slot."""
+    x, y, phi = leader[:3]
+    ang = slot.phibar - slot.kappa * phi + phi
+    cx = x + slot.rho_d * math.cos(ang) + offset[0]
+    cy = y + slot.rho_d * math.sin(ang) + offset[1]
+    return (round(cx - a * math.cos(heading), 4), round(cy - a * math.sin(heading), 4), heading, 0.0, 0.0, 0.0)
+
+
+def _rest(x, y, phi):
+    return (float(x), float(y), float(phi), 0.0, 0.0, 0.0)
+
+
+F1_SLOTS = (Slot(2.0, PI / 2), Slot(2.0, -PI / 2))
+F2_SLOTS5 = (Slot(3.0, PI / 2), Slot(2.0, 3 * PI / 4), Slot(3.0, -PI / 2), Slot(2.0, -3 * PI / 4), Slot(2.0, PI))
+F2_SLOTS = F2_SLOTS5[:4]
+
+
+def _f1(path, name, description, figure, **kw):
+    x0, y0, p0 = _start(path)
+    leader = _rest(x0 - 1.4, y0 - 1.4, p0)  # about 2 m off the path start
+    followers = (
+        _follower_at(leader, F1_SLOTS[0], (-2.1, 2.1), p0),  # about 3 m off its slot
+        _follower_at(leader, F1_SLOTS[1], (2.8, -2.8), p0),  # about 4 m off its slot
+    )
+    return Scenario(name, description, path, F1_SLOTS, leader, followers, figure=figure, **kw)
+
+
+def _build_registry() -> dict:
+    reg = {}
+
+    def add(s: Scenario):
+        reg[s.name] = s
+
+    tc, fc = three_corner(), four_corner()
+    add(
+        _f1(
+            tc,
+            "F1",
+            "triangle (2 followers) on the three-corner path; leader 2 m, followers 3 m and 4 m off",
+            "Figs. 4-7",
+        )
+    )
+    # Formation 2: pentagon, leader + 4 followers (the text); Table II lists a fifth pair.
+    lead = _rest(10.0, -18.0, PI / 2)
+    add(
+        Scenario(
+            "F2-1",
+            "pentagon (4 followers), three-corner path, every vehicle starts on y = -18 m",
+            tc,
+            F2_SLOTS,
+            lead,
+            tuple(_rest(x, -18.0, PI / 2) for x in (4.0, 7.0, 13.0, 16.0)),
+            figure="Fig. 8",
+        )
+    )
+    lead = _rest(24.0, -22.0, PI / 2)
+    add(
+        Scenario(
+            "F2-2",
+            "pentagon (4 followers), three-corner path, starts far (about 20 m) from the path",
+            tc,
+            F2_SLOTS,
+            lead,
+            (_rest(20.0, -26.0, 0.0), _rest(27.0, -27.0, PI / 4), _rest(29.0, -20.0, PI), _rest(22.0, -17.0, -PI / 2)),
+            figure="Fig. 9",
+        )
+    )
+    lead = _rest(9.0, -3.0, PI / 2)
+    add(
+        Scenario(
+            "F2-3",
+            "pentagon (4 followers), four-corner path, scattered starts",
+            fc,
+            F2_SLOTS,
+            lead,
+            (_rest(2.0, 4.0, 0.0), _rest(15.0, 6.0, PI), _rest(16.0, -6.0, PI / 2), _rest(4.0, -8.0, -PI / 4)),
+            figure="Fig. 10",
+        )
+    )
+    lead = _rest(10.0, -18.0, PI / 2)
+    add(
+        Scenario(
+            "F2-five",
+            "Table II's five-follower reading of Formation 2 (fifth slot 2 m, pi), three-corner path",
+            tc,
+            F2_SLOTS5,
+            lead,
+            tuple(_rest(x, -18.0, PI / 2) for x in (2.0, 5.0, 8.0, 13.0, 16.0)),
+            figure="Fig. 8 (Table II)",
+        )
+    )
+    # Formation 3: time-varying slots phi_d = phibar - theta_r (earth-fixed offsets), four-corner path.
+    x0, y0, p0 = _start(fc)
+    for name, bars, fig in (("F3-1", (0.0, PI), "Fig. 11"), ("F3-2", (PI / 2, 3 * PI / 2), "Fig. 12")):
+        slots = tuple(Slot(4.0, b, kappa=1.0) for b in bars)
+        lead = _rest(x0 - 1.5, y0 - 1.5, p0)
+        fol = (_follower_at(lead, slots[0], (1.5, -2.0), p0), _follower_at(lead, slots[1], (-2.0, 2.0), p0))
+        add(
+            Scenario(
+                name,
+                f"time-varying triangle, phi_d = {bars[0] / PI:g}pi - theta_r and {bars[1] / PI:g}pi - theta_r, "
+                "four-corner path",
+                fc,
+                slots,
+                lead,
+                fol,
+                figure=fig,
+            )
+        )
+    # Formation 4: pentagon around the leader; Formation 5: crescent ahead of it.
+    lead = _rest(x0 - 1.5, y0 - 1.5, p0)
+    s4 = tuple(Slot(3.0, 2 * PI * k / 5) for k in range(1, 6))
+    offs = ((1.0, 1.5), (-1.5, 1.0), (-1.0, -1.5), (1.5, -1.0), (2.0, 0.5))
+    add(
+        Scenario(
+            "F4",
+            "pentagon of 5 followers around the leader, four-corner path",
+            fc,
+            s4,
+            lead,
+            tuple(_follower_at(lead, s, o, p0) for s, o in zip(s4, offs)),
+            figure="Fig. 13",
+        )
+    )
+    x1, y1, p1 = _start(tc)
+    lead = _rest(x1 - 1.4, y1 - 1.4, p1)
+    s5 = tuple(Slot(3.0, a) for a in (5 * PI / 3, 11 * PI / 6, 13 * PI / 6, 7 * PI / 3, 2 * PI))
+    offs5 = ((-1.5, -1.0), (-1.0, -1.5), (-2.0, 0.5), (-1.0, 1.5), (-2.5, 0.0))
+    add(
+        Scenario(
+            "F5",
+            "crescent of 5 followers ahead of the leader, three-corner path",
+            tc,
+            s5,
+            lead,
+            tuple(_follower_at(lead, s, o, p1) for s, o in zip(s5, offs5)),
+            figure="Fig. 14",
+        )
+    )
+    add(
+        _f1(
+            tc,
+            "disturbance",
+            "F1 with F_d = 2500 (1, 1, 1) on every vehicle for 20 <= t < 25 s",
+            "Fig. 15",
+            disturbances=(Disturbance(20.0, 25.0, (2500.0, 2500.0, 2500.0)),),
+        )
+    )
+    add(
+        _f1(
+            tc,
+            "uncertainty",
+            "F1 with plant m11, m22, m33 times 16 for 15 <= t < 30 s (controllers nominal)",
+            "Fig. 16",
+            param_changes=(ParamChange(15.0, 30.0, (("m11", 16.0), ("m22", 16.0), ("m33", 16.0))),),
+        )
+    )
+    add(_f1(circle(), "circle", "F1 triangle on a 10 m circle", "Fig. 17"))
+    add(_f1(sine(), "sine", "F1 triangle on the circle modulated by a sinusoid, R = 10 + 0.5 sin(1.2 t)", "Fig. 18"))
+    add(_f1(tc, "current", "F1 in a steady 0.3 m/s current along +x (not in the paper)", "", current=(0.3, 0.0)))
+    return reg
+
+
+SCENARIOS = _build_registry()
+PAPER_SCENARIOS = tuple(n for n in SCENARIOS if n != "current")
+
+
+def get_scenario(name: str, **options) -> Scenario:
+    """A registered scenario by name, optionally with fields replaced (``limits="realistic"``)."""
+    if name not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {sorted(SCENARIOS)}, got {name!r}")
+    s = SCENARIOS[name]
+    return s.with_options(**options) if options else s
+
+
+__all__ = [
+    "Slot",
+    "Disturbance",
+    "ParamChange",
+    "Scenario",
+    "SCENARIOS",
+    "PAPER_SCENARIOS",
+    "get_scenario",
+    "COEFF_NAMES",
+    "RadialPath",
+]

@@ -1,0 +1,493 @@
+"""Continuous-time closed loop of Section 6: leader autopilot + N followers under a formation law.
+
+Every controller is evaluated inside the integrator (no sampling), as in the paper, so the
+simulation reproduces the certified error dynamics. The compiled kernel calls only the
+``jitable`` equations of :mod:`auvform_env` and :mod:`baselines.lyapunov`.
+
+State of one environment, flat (6 + 7 N,): leader (x, y, phi, u, v, r), then per follower
+(x_i, y_i, phi_i, u_i, v_i, r_i, phi_i^d) where phi_i^d is the heading reference (Eq. 28's
+internal state for the paper law; it integrates the leader's r for the three-input law).
+Auxiliary outputs per vehicle (N + 1, 10): V_c (3), F (3), error (3), Lyapunov value (1);
+leader error is (x - x_d, y - y_d, phi - phi_d) and its Lyapunov value U1 (Eq. 11);
+follower error is e_i (Eq. 24) with U2 (Eq. 30).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from auvform_env._jit import kernel
+from auvform_env.control import (
+    leader_kinematic_law,
+    saturate,
+    tracking_error,
+    tracking_error_rate,
+    velocity_loop,
+)
+from auvform_env.dynamics import body_accel, kinematics
+from auvform_env.formation import (
+    formation_error,
+    formation_error_rate,
+    leader_feedforward,
+    leader_feedforward_rate,
+    slot,
+)
+
+from .lyapunov import follower_law, follower_law_rate
+
+N_AUX = 10
+# gains vector layout
+G_K1, G_K2, G_K3, G_KD1, G_KD2, G_KD3, G_G1, G_G2, G_G3, G_A = range(10)
+
+
+@kernel
+def plant_coefficients(t, c_nom, pwin, out):
+    """Plant Eq. 2 coefficients at t: nominal times the factors of every active window.
+
+    pwin rows: (t0, t1, f_m11, f_m22, f_m33, f_Xu, f_Yv, f_Nr, f_Xuu, f_Yvv, f_Nrr), active on
+    t0 <= t < t1 (the Section 6 case is one row with 16 on the three masses, 15 <= t < 30 s).
+    """
+    for i in range(9):
+        out[i] = c_nom[i]
+    for w in range(pwin.shape[0]):
+        if pwin[w, 0] <= t < pwin[w, 1]:
+            for i in range(9):
+                out[i] *= pwin[w, 2 + i]
+
+
+@kernel
+def disturbance_force(t, dwin, out):
+    """Sum of active disturbance windows, rows (t0, t1, F_u, F_v, tau_r) (N, N, N m)."""
+    out[0] = 0.0
+    out[1] = 0.0
+    out[2] = 0.0
+    for w in range(dwin.shape[0]):
+        if dwin[w, 0] <= t < dwin[w, 1]:
+            out[0] += dwin[w, 2]
+            out[1] += dwin[w, 3]
+            out[2] += dwin[w, 4]
+
+
+@kernel
+def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, fmax, vmax):
+    """d/dt of one environment's flat state; fills ``aux`` with commands, forces, errors.
+
+    ref: (x_d, y_d, phi_d, u_d, r_d, u_d', r_d') at t. slots (N, 4): rho_d, phibar, kappa,
+    omega_s. c_nom / c_pl: controller / plant Eq. 2 coefficients. fd: disturbance force (3,)
+    added to every vehicle's input. cur: steady current (2,), earth frame.
+    """
+    n = slots.shape[0]
+    k1, k2, k3 = gains[0], gains[1], gains[2]
+    kd1, kd2, kd3 = gains[3], gains[4], gains[5]
+    g1, g2, g3, a = gains[6], gains[7], gains[8], gains[9]
+    x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
+    # ---- leader: Eqs. 5, 7, 9-10, 16
+    e1, e2, e3 = tracking_error(x, yl, phi, ref[0], ref[1], ref[2])
+    de1, de2, de3 = tracking_error_rate(e1, e2, e3, u, v, r, ref[3], ref[4])
+    uc, vc, rc, duc, dvc, drc = leader_kinematic_law(
+        e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], k1, k2, k3, rmap
+    )
+    uc, duc = saturate(uc, duc, vmax[0])
+    vc, dvc = saturate(vc, dvc, vmax[1])
+    rc, drc = saturate(rc, drc, vmax[2])
+    fu, fv, tr = velocity_loop(
+        u,
+        v,
+        r,
+        uc,
+        vc,
+        rc,
+        duc,
+        dvc,
+        drc,
+        kd1,
+        kd2,
+        kd3,
+        c_nom[0],
+        c_nom[1],
+        c_nom[2],
+        c_nom[3],
+        c_nom[4],
+        c_nom[5],
+        c_nom[6],
+        c_nom[7],
+        c_nom[8],
+    )
+    fu = min(max(fu, -fmax[0]), fmax[0])
+    fv = min(max(fv, -fmax[1]), fmax[1])
+    tr = min(max(tr, -fmax[2]), fmax[2])
+    du, dv, dr = body_accel(
+        u,
+        v,
+        r,
+        fu + fd[0],
+        fv + fd[1],
+        tr + fd[2],
+        c_pl[0],
+        c_pl[1],
+        c_pl[2],
+        c_pl[3],
+        c_pl[4],
+        c_pl[5],
+        c_pl[6],
+        c_pl[7],
+        c_pl[8],
+    )
+    xd, ydd, pd = kinematics(phi, u, v, r)
+    dy[0] = xd + cur[0]
+    dy[1] = ydd + cur[1]
+    dy[2] = pd
+    dy[3] = du
+    dy[4] = dv
+    dy[5] = dr
+    aux[0, 0] = uc
+    aux[0, 1] = vc
+    aux[0, 2] = rc
+    aux[0, 3] = fu
+    aux[0, 4] = fv
+    aux[0, 5] = tr
+    aux[0, 6] = x - ref[0]
+    aux[0, 7] = yl - ref[1]
+    aux[0, 8] = e3
+    aux[0, 9] = 0.5 * (k1 * e1 * e1 + k2 * e2 * e2 + k3 * np.tan(e3) ** 2)
+    # ---- followers: Eqs. 19-28 (corrected), each through its own Eq. 16 loop
+    for j in range(n):
+        o = 6 + 7 * j
+        xi, yi, phii, ui, vi, ri, phiref = y[o], y[o + 1], y[o + 2], y[o + 3], y[o + 4], y[o + 5], y[o + 6]
+        rho_d = slots[j, 0]
+        phi_d, dphi_d = slot(slots[j, 1], slots[j, 2], slots[j, 3], t, phi, r)
+        om = r + dphi_d
+        dom = dr - slots[j, 2] * dr
+        ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phiref, rho_d, phi_d, a)
+        psi = phi - phii
+        beta = phi_d + psi
+        l1, l2 = leader_feedforward(psi, beta, u, v, om, rho_d)
+        ucf, vcf, rcf, dphiref = follower_law(law, ex, ey, ephi, l1, l2, r, g1, g2, g3, a)
+        dex, dey, dephi = formation_error_rate(ex, ey, l1, l2, ui, vi, ri, dphiref, a)
+        dl1, dl2 = leader_feedforward_rate(psi, beta, u, v, om, du, dv, dom, r - ri, om - ri, rho_d)
+        ducf, dvcf, drcf = follower_law_rate(law, ex, ey, ephi, dex, dey, dephi, l1, l2, dl1, dl2, r, dr, g1, g2, g3, a)
+        ucf, ducf = saturate(ucf, ducf, vmax[0])
+        vcf, dvcf = saturate(vcf, dvcf, vmax[1])
+        rcf, drcf = saturate(rcf, drcf, vmax[2])
+        fuf, fvf, trf = velocity_loop(
+            ui,
+            vi,
+            ri,
+            ucf,
+            vcf,
+            rcf,
+            ducf,
+            dvcf,
+            drcf,
+            kd1,
+            kd2,
+            kd3,
+            c_nom[0],
+            c_nom[1],
+            c_nom[2],
+            c_nom[3],
+            c_nom[4],
+            c_nom[5],
+            c_nom[6],
+            c_nom[7],
+            c_nom[8],
+        )
+        fuf = min(max(fuf, -fmax[0]), fmax[0])
+        fvf = min(max(fvf, -fmax[1]), fmax[1])
+        trf = min(max(trf, -fmax[2]), fmax[2])
+        dui, dvi, dri = body_accel(
+            ui,
+            vi,
+            ri,
+            fuf + fd[0],
+            fvf + fd[1],
+            trf + fd[2],
+            c_pl[0],
+            c_pl[1],
+            c_pl[2],
+            c_pl[3],
+            c_pl[4],
+            c_pl[5],
+            c_pl[6],
+            c_pl[7],
+            c_pl[8],
+        )
+        xdi, ydi, pdi = kinematics(phii, ui, vi, ri)
+        dy[o] = xdi + cur[0]
+        dy[o + 1] = ydi + cur[1]
+        dy[o + 2] = pdi
+        dy[o + 3] = dui
+        dy[o + 4] = dvi
+        dy[o + 5] = dri
+        dy[o + 6] = dphiref
+        aux[j + 1, 0] = ucf
+        aux[j + 1, 1] = vcf
+        aux[j + 1, 2] = rcf
+        aux[j + 1, 3] = fuf
+        aux[j + 1, 4] = fvf
+        aux[j + 1, 5] = trf
+        aux[j + 1, 6] = ex
+        aux[j + 1, 7] = ey
+        aux[j + 1, 8] = ephi
+        aux[j + 1, 9] = 0.5 * (ex * ex + ey * ey) + a * g3 * ephi * ephi / (2.0 * g2)
+
+
+@kernel
+def integrate(
+    y0,
+    ref,
+    path_idx,
+    slots,
+    law,
+    rmap,
+    gains,
+    c_nom,
+    pwin,
+    dwin,
+    cur,
+    fmax,
+    vmax,
+    t0,
+    h,
+    n_steps,
+    rec_every,
+    Y,
+    AUX,
+    div_t,
+):
+    """Fixed-step RK4 of :func:`env_rhs` for B environments (compiled loop, no Python per step).
+
+    y0 (B, S); ref (P, 2 n_steps + 1, 7) sampled every h/2 from t0; path_idx (B,) row of ref;
+    slots (B, N, 4); pwin (B, W, 11); dwin (B, W', 5); cur (B, 2). Records every
+    ``rec_every`` steps into Y (B, R, S) and AUX (B, R, N + 1, 10) (pre-filled with NaN by
+    the caller); div_t[b] is the time of numerical blow-up, or NaN.
+    """
+    nb, ns = y0.shape
+    n = slots.shape[1]
+    k1 = np.empty(ns)
+    k2 = np.empty(ns)
+    k3 = np.empty(ns)
+    k4 = np.empty(ns)
+    yt = np.empty(ns)
+    aux = np.empty((n + 1, 10))
+    c_pl = np.empty(9)
+    fd = np.empty(3)
+    for b in range(nb):
+        y = y0[b].copy()
+        div_t[b] = np.nan
+        p = path_idx[b]
+        rec = 0
+        for k in range(n_steps + 1):
+            t = t0 + k * h
+            plant_coefficients(t, c_nom, pwin[b], c_pl)
+            disturbance_force(t, dwin[b], fd)
+            env_rhs(t, y, k1, aux, ref[p, 2 * k], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            if k % rec_every == 0:
+                Y[b, rec] = y
+                AUX[b, rec] = aux
+                rec += 1
+            if k == n_steps:
+                break
+            th = t + 0.5 * h
+            plant_coefficients(th, c_nom, pwin[b], c_pl)
+            disturbance_force(th, dwin[b], fd)
+            for i in range(ns):
+                yt[i] = y[i] + 0.5 * h * k1[i]
+            env_rhs(th, yt, k2, aux, ref[p, 2 * k + 1], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            for i in range(ns):
+                yt[i] = y[i] + 0.5 * h * k2[i]
+            env_rhs(th, yt, k3, aux, ref[p, 2 * k + 1], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            t1 = t + h
+            plant_coefficients(t1, c_nom, pwin[b], c_pl)
+            disturbance_force(t1, dwin[b], fd)
+            for i in range(ns):
+                yt[i] = y[i] + h * k3[i]
+            env_rhs(t1, yt, k4, aux, ref[p, 2 * k + 2], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            ok = True
+            for i in range(ns):
+                y[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+                if not (abs(y[i]) < 1e6):
+                    ok = False
+            if not ok:
+                div_t[b] = t1
+                break
+
+
+# ----------------------------------------------------------------------------- Python API
+
+DEFAULT_H = 1e-3  # s; RK4 at 1e-2 s blows up in the start-from-rest transient (ERRATA)
+
+
+def _pack(scenarios, law: str, rmap: str, limits: str | None):
+    from auvform_env.control import RMAPS
+    from auvform_env.params import get_limits
+
+    from .lyapunov import law_code
+
+    if rmap not in RMAPS:
+        raise ValueError(f"rmap must be one of {sorted(RMAPS)}, got {rmap!r}")
+    n = scenarios[0].n_followers
+    if any(s.n_followers != n for s in scenarios):
+        raise ValueError("scenarios of one batch must have the same number of followers")
+    g = scenarios[0].gains
+    veh = scenarios[0].vehicle
+    lim = get_limits(limits or scenarios[0].limits)
+    y0 = np.array(
+        [np.concatenate([s.leader0, *[np.r_[f, s.leader0[2]] for f in s.followers0]]) for s in scenarios],
+        dtype=float,
+    )
+    slots = np.array([[[sl.rho_d, sl.phibar, sl.kappa, sl.omega_s] for sl in s.slots] for s in scenarios])
+    w1 = max(1, max(len(s.param_changes) for s in scenarios))
+    w2 = max(1, max(len(s.disturbances) for s in scenarios))
+    pwin = np.zeros((len(scenarios), w1, 11))
+    pwin[:, :, 2:] = 1.0
+    dwin = np.zeros((len(scenarios), w2, 5))
+    for b, s in enumerate(scenarios):
+        for w, pc in enumerate(s.param_changes):
+            pwin[b, w] = pc.row()
+        for w, d in enumerate(s.disturbances):
+            dwin[b, w] = d.row()
+    cur = np.array([s.current for s in scenarios], dtype=float)
+    gains = np.array([*g.k, *g.K, *g.gamma, g.a], dtype=float)
+    return dict(
+        y0=y0,
+        slots=slots,
+        law=law_code(law),
+        rmap=RMAPS[rmap],
+        gains=gains,
+        c_nom=veh.coefficients(),
+        pwin=pwin,
+        dwin=dwin,
+        cur=cur,
+        fmax=lim.force_array().astype(float),
+        vmax=lim.speed_array().astype(float),
+    )
+
+
+def simulate_batch(
+    scenarios, law="three-input", rmap="robust", limits=None, duration=None, h=DEFAULT_H, record_dt=0.01
+):
+    """Simulate several scenarios (same number of followers) with the analytic controllers.
+
+    Returns a list of :class:`~auvform_env.trajectory.Trajectory`, one per scenario.
+    ``limits`` overrides each scenario's own (``"none"`` or ``"realistic"``).
+    """
+    from auvform_env.trajectory import Trajectory
+
+    scenarios = list(scenarios)
+    if not (h > 0 and np.isfinite(h)):
+        raise ValueError(f"h must be a positive step (s), got {h!r}")
+    rec_every = max(1, int(round(record_dt / h)))
+    duration = float(duration if duration is not None else scenarios[0].duration)
+    if not duration > 0:
+        raise ValueError(f"duration must be > 0 (s), got {duration!r}")
+    n_steps = int(round(duration / h))
+    p = _pack(scenarios, law, rmap, limits)
+    paths, path_idx = [], np.empty(len(scenarios), dtype=np.int64)
+    for b, s in enumerate(scenarios):
+        if s.path not in paths:
+            paths.append(s.path)
+        path_idx[b] = paths.index(s.path)
+    tg = np.arange(2 * n_steps + 1) * (0.5 * h)
+    ref = np.stack([pth.reference(tg) for pth in paths])
+    nb, ns = p["y0"].shape
+    n = p["slots"].shape[1]
+    n_rec = n_steps // rec_every + 1
+    Y = np.full((nb, n_rec, ns), np.nan)
+    AUX = np.full((nb, n_rec, n + 1, N_AUX), np.nan)
+    div_t = np.full(nb, np.nan)
+    integrate(
+        p["y0"],
+        ref,
+        path_idx,
+        p["slots"],
+        p["law"],
+        p["rmap"],
+        p["gains"],
+        p["c_nom"],
+        p["pwin"],
+        p["dwin"],
+        p["cur"],
+        p["fmax"],
+        p["vmax"],
+        0.0,
+        h,
+        n_steps,
+        rec_every,
+        Y,
+        AUX,
+        div_t,
+    )
+    t = np.arange(n_rec) * rec_every * h
+    out = []
+    for b, s in enumerate(scenarios):
+        veh = np.concatenate([Y[b, :, None, 0:6], Y[b, :, 6:].reshape(n_rec, n, 7)[:, :, :6]], axis=1)
+        out.append(
+            Trajectory(
+                scenario=s.name,
+                controller=f"lyapunov-{law}",
+                t=t,
+                poses=veh[..., :3],
+                velocities=veh[..., 3:6],
+                commands=AUX[b, :, :, 0:3],
+                forces=AUX[b, :, :, 3:6],
+                errors=AUX[b, :, :, 6:9],
+                lyapunov=AUX[b, :, :, 9],
+                ref=ref[path_idx[b], :: 2 * rec_every],
+                slots=p["slots"][b],
+                a=s.gains.a,
+                diverged_time=None if np.isnan(div_t[b]) else float(div_t[b]),
+                info={
+                    "law": law,
+                    "rmap": rmap,
+                    "limits": limits or s.limits,
+                    "h": h,
+                    "phi_ref": Y[b, :, 6:].reshape(n_rec, n, 7)[:, :, 6],
+                },
+            )
+        )
+    return out
+
+
+def simulate(scenario, law="three-input", rmap="robust", limits=None, duration=None, h=DEFAULT_H, record_dt=0.01):
+    """Simulate one scenario (object or registered name); see :func:`simulate_batch`."""
+    from auvform_env.scenarios import get_scenario
+
+    if isinstance(scenario, str):
+        scenario = get_scenario(scenario)
+    return simulate_batch([scenario], law, rmap, limits, duration, h, record_dt)[0]
+
+
+def closed_loop_rhs(scenario, law="three-input", rmap="robust", limits=None):
+    """f(t, y) of the same closed loop for scipy's ``solve_ivp`` (accuracy reference)."""
+    p = _pack([scenario], law, rmap, limits)
+    n = p["slots"].shape[1]
+    aux = np.empty((n + 1, N_AUX))
+    c_pl = np.empty(9)
+    fd = np.empty(3)
+    path = scenario.path
+
+    def f(t, y):
+        dy = np.empty_like(y)
+        plant_coefficients(t, p["c_nom"], p["pwin"][0], c_pl)
+        disturbance_force(t, p["dwin"][0], fd)
+        env_rhs(
+            t,
+            y,
+            dy,
+            aux,
+            path.reference(np.array(t)),
+            p["slots"][0],
+            p["law"],
+            p["rmap"],
+            p["gains"],
+            p["c_nom"],
+            c_pl,
+            fd,
+            p["cur"][0],
+            p["fmax"],
+            p["vmax"],
+        )
+        return dy
+
+    return f, p["y0"][0].copy()
