@@ -17,14 +17,6 @@ from __future__ import annotations
 import numpy as np
 
 from auvform_env._jit import kernel
-from auvform_env.control import (
-    leader_kinematic_law,
-    saturate,
-    tracking_error,
-    tracking_error_rate,
-    velocity_loop,
-)
-from auvform_env.dynamics import body_accel, kinematics
 from auvform_env.formation import (
     formation_error,
     formation_error_rate,
@@ -32,40 +24,19 @@ from auvform_env.formation import (
     leader_feedforward_rate,
     slot,
 )
+from auvform_env.world import (
+    N_AUX,
+    command_force,
+    disturbance_force,
+    leader_rhs,
+    plant_coefficients,
+    vehicle_rhs,
+)
 
 from .lyapunov import follower_law, follower_law_rate
 
-N_AUX = 10
 # gains vector layout
 G_K1, G_K2, G_K3, G_KD1, G_KD2, G_KD3, G_G1, G_G2, G_G3, G_A = range(10)
-
-
-@kernel
-def plant_coefficients(t, c_nom, pwin, out):
-    """Plant Eq. 2 coefficients at t: nominal times the factors of every active window.
-
-    pwin rows: (t0, t1, f_m11, f_m22, f_m33, f_Xu, f_Yv, f_Nr, f_Xuu, f_Yvv, f_Nrr), active on
-    t0 <= t < t1 (the Section 6 case is one row with 16 on the three masses, 15 <= t < 30 s).
-    """
-    for i in range(9):
-        out[i] = c_nom[i]
-    for w in range(pwin.shape[0]):
-        if pwin[w, 0] <= t < pwin[w, 1]:
-            for i in range(9):
-                out[i] *= pwin[w, 2 + i]
-
-
-@kernel
-def disturbance_force(t, dwin, out):
-    """Sum of active disturbance windows, rows (t0, t1, F_u, F_v, tau_r) (N, N, N m)."""
-    out[0] = 0.0
-    out[1] = 0.0
-    out[2] = 0.0
-    for w in range(dwin.shape[0]):
-        if dwin[w, 0] <= t < dwin[w, 1]:
-            out[0] += dwin[w, 2]
-            out[1] += dwin[w, 3]
-            out[2] += dwin[w, 4]
 
 
 @kernel
@@ -76,82 +47,11 @@ def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, f
     omega_s. c_nom / c_pl: controller / plant Eq. 2 coefficients. fd: disturbance force (3,)
     added to every vehicle's input. cur: steady current (2,), earth frame.
     """
-    n = slots.shape[0]
-    k1, k2, k3 = gains[0], gains[1], gains[2]
-    kd1, kd2, kd3 = gains[3], gains[4], gains[5]
     g1, g2, g3, a = gains[6], gains[7], gains[8], gains[9]
+    leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
     x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
-    # ---- leader: Eqs. 5, 7, 9-10, 16
-    e1, e2, e3 = tracking_error(x, yl, phi, ref[0], ref[1], ref[2])
-    de1, de2, de3 = tracking_error_rate(e1, e2, e3, u, v, r, ref[3], ref[4])
-    uc, vc, rc, duc, dvc, drc = leader_kinematic_law(
-        e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], k1, k2, k3, rmap
-    )
-    uc, duc = saturate(uc, duc, vmax[0])
-    vc, dvc = saturate(vc, dvc, vmax[1])
-    rc, drc = saturate(rc, drc, vmax[2])
-    fu, fv, tr = velocity_loop(
-        u,
-        v,
-        r,
-        uc,
-        vc,
-        rc,
-        duc,
-        dvc,
-        drc,
-        kd1,
-        kd2,
-        kd3,
-        c_nom[0],
-        c_nom[1],
-        c_nom[2],
-        c_nom[3],
-        c_nom[4],
-        c_nom[5],
-        c_nom[6],
-        c_nom[7],
-        c_nom[8],
-    )
-    fu = min(max(fu, -fmax[0]), fmax[0])
-    fv = min(max(fv, -fmax[1]), fmax[1])
-    tr = min(max(tr, -fmax[2]), fmax[2])
-    du, dv, dr = body_accel(
-        u,
-        v,
-        r,
-        fu + fd[0],
-        fv + fd[1],
-        tr + fd[2],
-        c_pl[0],
-        c_pl[1],
-        c_pl[2],
-        c_pl[3],
-        c_pl[4],
-        c_pl[5],
-        c_pl[6],
-        c_pl[7],
-        c_pl[8],
-    )
-    xd, ydd, pd = kinematics(phi, u, v, r)
-    dy[0] = xd + cur[0]
-    dy[1] = ydd + cur[1]
-    dy[2] = pd
-    dy[3] = du
-    dy[4] = dv
-    dy[5] = dr
-    aux[0, 0] = uc
-    aux[0, 1] = vc
-    aux[0, 2] = rc
-    aux[0, 3] = fu
-    aux[0, 4] = fv
-    aux[0, 5] = tr
-    aux[0, 6] = x - ref[0]
-    aux[0, 7] = yl - ref[1]
-    aux[0, 8] = e3
-    aux[0, 9] = 0.5 * (k1 * e1 * e1 + k2 * e2 * e2 + k3 * np.tan(e3) ** 2)
-    # ---- followers: Eqs. 19-28 (corrected), each through its own Eq. 16 loop
-    for j in range(n):
+    du, dv, dr = dy[3], dy[4], dy[5]  # the leader's actual acceleration feeds V_c' (Eq. 16)
+    for j in range(slots.shape[0]):
         o = 6 + 7 * j
         xi, yi, phii, ui, vi, ri, phiref = y[o], y[o + 1], y[o + 2], y[o + 3], y[o + 4], y[o + 5], y[o + 6]
         rho_d = slots[j, 0]
@@ -166,66 +66,9 @@ def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, f
         dex, dey, dephi = formation_error_rate(ex, ey, l1, l2, ui, vi, ri, dphiref, a)
         dl1, dl2 = leader_feedforward_rate(psi, beta, u, v, om, du, dv, dom, r - ri, om - ri, rho_d)
         ducf, dvcf, drcf = follower_law_rate(law, ex, ey, ephi, dex, dey, dephi, l1, l2, dl1, dl2, r, dr, g1, g2, g3, a)
-        ucf, ducf = saturate(ucf, ducf, vmax[0])
-        vcf, dvcf = saturate(vcf, dvcf, vmax[1])
-        rcf, drcf = saturate(rcf, drcf, vmax[2])
-        fuf, fvf, trf = velocity_loop(
-            ui,
-            vi,
-            ri,
-            ucf,
-            vcf,
-            rcf,
-            ducf,
-            dvcf,
-            drcf,
-            kd1,
-            kd2,
-            kd3,
-            c_nom[0],
-            c_nom[1],
-            c_nom[2],
-            c_nom[3],
-            c_nom[4],
-            c_nom[5],
-            c_nom[6],
-            c_nom[7],
-            c_nom[8],
-        )
-        fuf = min(max(fuf, -fmax[0]), fmax[0])
-        fvf = min(max(fvf, -fmax[1]), fmax[1])
-        trf = min(max(trf, -fmax[2]), fmax[2])
-        dui, dvi, dri = body_accel(
-            ui,
-            vi,
-            ri,
-            fuf + fd[0],
-            fvf + fd[1],
-            trf + fd[2],
-            c_pl[0],
-            c_pl[1],
-            c_pl[2],
-            c_pl[3],
-            c_pl[4],
-            c_pl[5],
-            c_pl[6],
-            c_pl[7],
-            c_pl[8],
-        )
-        xdi, ydi, pdi = kinematics(phii, ui, vi, ri)
-        dy[o] = xdi + cur[0]
-        dy[o + 1] = ydi + cur[1]
-        dy[o + 2] = pdi
-        dy[o + 3] = dui
-        dy[o + 4] = dvi
-        dy[o + 5] = dri
+        command_force(ui, vi, ri, ucf, vcf, rcf, ducf, dvcf, drcf, gains, c_nom, fmax, vmax, aux[j + 1])
+        vehicle_rhs(y, o, aux[j + 1, 3], aux[j + 1, 4], aux[j + 1, 5], fd, c_pl, cur, dy)
         dy[o + 6] = dphiref
-        aux[j + 1, 0] = ucf
-        aux[j + 1, 1] = vcf
-        aux[j + 1, 2] = rcf
-        aux[j + 1, 3] = fuf
-        aux[j + 1, 4] = fvf
-        aux[j + 1, 5] = trf
         aux[j + 1, 6] = ex
         aux[j + 1, 7] = ey
         aux[j + 1, 8] = ephi
