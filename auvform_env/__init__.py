@@ -12,6 +12,37 @@ from .trajectory import Trajectory
 
 __version__ = "0.1.0"
 
+
+def _register():
+    # Gymnasium 1.x has no plugin entry points: register at import time.
+    import gymnasium
+
+    if "AUVFormation-v0" not in gymnasium.registry:
+        gymnasium.register(
+            id="AUVFormation-v0",
+            entry_point="auvform_env.gym_env:AUVFormationEnv",
+            vector_entry_point="auvform_env.gym_env:AUVFormationVectorEnv",
+            max_episode_steps=3000,  # 60 s at the default control_dt = 0.02 s (longest paper scenario)
+        )
+
+
+_register()
+
+
+def parallel_env(scenario="F1", render_mode=None, **options):
+    """PettingZoo ParallelEnv (followers are the agents); see :mod:`auvform_env.parallel_env`."""
+    from .parallel_env import parallel_env as _pe
+
+    return _pe(scenario, render_mode=render_mode, **options)
+
+
+def env(scenario="F1", render_mode=None, **options):
+    """PettingZoo AEC env (``parallel_to_aec`` of :func:`parallel_env`)."""
+    from .parallel_env import env as _env
+
+    return _env(scenario, render_mode=render_mode, **options)
+
+
 __all__ = [
     "LIMITS",
     "Gains",

@@ -36,16 +36,38 @@ class Path:
 
     def reference(self, t) -> np.ndarray:
         """Reference table (..., 7) with the columns of :data:`REF_FIELDS`."""
-        t = np.asarray(t, dtype=float)
-        p, dp, ddp, dddp = (np.asarray(z, dtype=complex) for z in self.derivatives(t))
-        xd, yd = dp.real, dp.imag
-        u_d = np.abs(dp)
-        cross = (np.conj(dp) * ddp).imag  # x' y'' - y' x''
-        r_d = cross / u_d**2
-        u_d_dot = (np.conj(dp) * ddp).real / u_d
-        r_d_dot = (np.conj(dp) * dddp).imag / u_d**2 - 2.0 * r_d * u_d_dot / u_d
-        phi_d = np.arctan2(yd, xd)
-        return np.stack([p.real, p.imag, phi_d, u_d, r_d, u_d_dot, r_d_dot], axis=-1)
+        return reference_table(*self.derivatives(np.asarray(t, dtype=float)))
+
+
+def reference_table(p, dp, ddp, dddp) -> np.ndarray:
+    """Section 4.1: (x_d, y_d, phi_d, u_d, r_d, u_d', r_d') from p and its first three derivatives."""
+    p, dp, ddp, dddp = (np.asarray(z, dtype=complex) for z in (p, dp, ddp, dddp))
+    u_d = np.abs(dp)
+    r_d = (np.conj(dp) * ddp).imag / u_d**2  # (x' y'' - y' x'') / u_d^2
+    u_d_dot = (np.conj(dp) * ddp).real / u_d
+    r_d_dot = (np.conj(dp) * dddp).imag / u_d**2 - 2.0 * r_d * u_d_dot / u_d
+    phi_d = np.arctan2(dp.imag, dp.real)
+    return np.stack([p.real, p.imag, phi_d, u_d, r_d, u_d_dot, r_d_dot], axis=-1)
+
+
+def radial_derivatives(t, R0, A, Omega, c, omega, b):
+    """p and its first three derivatives for p = (R0 + A cos(Omega t + c)) exp(i (omega t + b)).
+
+    Broadcasts over arrays of t and of the parameters (one radial path per environment).
+    """
+    ph = Omega * t + c
+    R = R0 + A * np.cos(ph)
+    R1 = -A * Omega * np.sin(ph)
+    R2 = -A * Omega**2 * np.cos(ph)
+    R3 = A * Omega**3 * np.sin(ph)
+    w = omega
+    e = np.exp(1j * (w * t + b))
+    return (
+        R * e,
+        (R1 + 1j * w * R) * e,
+        (R2 + 2j * w * R1 - w**2 * R) * e,
+        (R3 + 3j * w * R2 - 3 * w**2 * R1 - 1j * w**3 * R) * e,
+    )
 
 
 @dataclass(frozen=True)
@@ -75,19 +97,13 @@ class RadialPath(Path):
         if self.omega == 0:
             raise ValueError("RadialPath.omega must be non-zero (the path must move)")
 
+    @property
+    def params(self) -> tuple:
+        """(R0, A, Omega, c, omega, b), the arguments of :func:`radial_derivatives`."""
+        return (self.R0, self.A, self.Omega, self.c, self.omega, self.b)
+
     def derivatives(self, t):
-        ph = self.Omega * t + self.c
-        R = self.R0 + self.A * np.cos(ph)
-        R1 = -self.A * self.Omega * np.sin(ph)
-        R2 = -self.A * self.Omega**2 * np.cos(ph)
-        R3 = self.A * self.Omega**3 * np.sin(ph)
-        w = self.omega
-        e = np.exp(1j * (w * t + self.b))
-        p = R * e
-        dp = (R1 + 1j * w * R) * e
-        ddp = (R2 + 2j * w * R1 - w**2 * R) * e
-        dddp = (R3 + 3j * w * R2 - 3 * w**2 * R1 - 1j * w**3 * R) * e
-        return p, dp, ddp, dddp
+        return radial_derivatives(t, *self.params)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,459 @@
+"""Natively batched formation world: B scenarios x N followers, one step code for every env.
+
+The PettingZoo ParallelEnv (B = 1), the Gymnasium vector env and the SB3 adapter are thin
+views over :class:`FormationBatch`; none of them integrates anything itself.
+
+Observation of follower i (float32, ``OBS_DIM`` = 15), shared by the Lyapunov baseline and
+learned policies:
+
+=====  ============  =====  ========================================================
+index  name          unit   meaning
+=====  ============  =====  ========================================================
+0      e_x           m      Eq. 24 formation error, follower frame, surge axis
+1      e_y           m      Eq. 24 formation error, follower frame, sway axis
+2      e_phi         rad    phi - phi_i: leader heading minus own heading (Eq. 19)
+3      sin_psi       -      sin(psi), psi = phi - phi_i
+4      cos_psi       -      cos(psi)
+5      u_i           m/s    own surge velocity
+6      v_i           m/s    own sway velocity
+7      r_i           rad/s  own yaw rate
+8      u             m/s    leader surge velocity
+9      v             m/s    leader sway velocity
+10     r             rad/s  leader yaw rate
+11     rho_d         m      slot distance
+12     sin_phi_d     -      sin of slot bearing phi_d (leader frame)
+13     cos_phi_d     -      cos of slot bearing phi_d
+14     phi_d_rate    rad/s  d(phi_d)/dt (non-zero for time-varying slots, Formation 3)
+=====  ============  =====  ========================================================
+
+Values are clipped to ``OBS_LOW``/``OBS_HIGH`` (errors +-50 m, velocities +-20); in every
+Section 6 scenario they are O(1) after the first second.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ._jit import kernel
+from .dynamics import jit_wrap_angle
+from .formation import formation_error, slot
+from .params import get_limits
+from .references import RadialPath, radial_derivatives, reference_table
+from .scenarios import SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
+from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance
+
+OBS_LAYOUT_VERSION = 1
+OBS_NAMES = (
+    "e_x", "e_y", "e_phi", "sin_psi", "cos_psi", "u_i", "v_i", "r_i", "u", "v", "r",
+    "rho_d", "sin_phi_d", "cos_phi_d", "phi_d_rate",
+)  # fmt: skip
+OBS_DIM = len(OBS_NAMES)
+OBS_HIGH = np.array([50, 50, math.pi, 1, 1, 20, 20, 20, 20, 20, 20, 50, 1, 1, 20], dtype=np.float32)
+OBS_LOW = -OBS_HIGH
+OBS_LOW[11] = 0.0
+ACTION_MODES = ("velocity", "force")
+PATH_CHOICES = ("three-corner", "four-corner", "circle", "sine")
+
+
+@dataclass(frozen=True)
+class RandomSpec:
+    """The ``random`` scenario family: every field is drawn from the generator seeded at reset."""
+
+    n_followers: int = 3  # followers per scenario
+    rho_range: tuple = (1.5, 4.0)  # slot distance (m)
+    min_slot_gap: float = 1.2  # minimum distance between slots and from the leader (m)
+    offset_range: tuple = (0.5, 4.0)  # initial distance of C_i from its slot (m)
+    leader_offset_range: tuple = (0.0, 2.0)  # initial distance of the leader from the path start (m)
+    paths: tuple = PATH_CHOICES
+    time_varying_prob: float = 0.1  # probability that the slots are earth-fixed (Formation 3 style)
+    disturbance_prob: float = 0.2  # probability of a force window
+    disturbance_max: float = 1500.0  # N / N m per axis
+    current_max: float = 0.2  # m/s
+    mass_change_prob: float = 0.2  # probability of a plant mass window
+    mass_factor_range: tuple = (0.5, 4.0)
+    duration: float = 30.0  # s
+
+    def __post_init__(self):
+        if not (isinstance(self.n_followers, int) and 1 <= self.n_followers <= 64):
+            raise ValueError(f"RandomSpec.n_followers must be an int in [1, 64], got {self.n_followers!r}")
+        for p in self.paths:
+            if p not in PATH_CHOICES:
+                raise ValueError(f"RandomSpec.paths entries must be in {PATH_CHOICES}, got {p!r}")
+        if not (0 < self.rho_range[0] <= self.rho_range[1]):
+            raise ValueError(f"RandomSpec.rho_range must satisfy 0 < lo <= hi, got {self.rho_range!r}")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Options of every auvform environment (unknown options raise ``ValueError``).
+
+    scenario: a registered name (``auvform scenarios``), ``"random"`` or a Scenario object.
+    control_dt: policy period (s), zero-order hold. substeps: RK4 steps per period. With Table II's
+        gains the three-input baseline keeps its steady error under 1e-3 m up to 0.02 s and degrades
+        beyond (0.03 s: 1.3e-2 m; 0.04 s: no settling), as a sampled gain of 70 1/s predicts; 0.02 s
+        is the default.
+    action_mode: ``"velocity"`` (u, v, r commands into Eq. 16) or ``"force"`` (F_u, F_v, tau_r).
+    action_scale: physical value of action +-1, per axis; default from the realistic limits.
+    limits: ``"none"`` or ``"realistic"``; None keeps the scenario's own.
+    c_phi, c_u: reward weights of e_phi^2 and |action|^2.
+    lost_bound: formation lost when a follower's |e_xy| exceeds it (m).
+    safety_radius: collision when two vehicles' reference points come closer (m).
+    duration: episode length (s); None keeps the scenario's.
+    random: the RandomSpec of the random family. rmap: the leader's Eq. 10 map.
+    """
+
+    scenario: object = "F1"
+    control_dt: float = 0.02  # largest period at which the baseline stays accurate (README)
+    substeps: int = 10  # RK4 step 2 ms
+    action_mode: str = "velocity"
+    action_scale: tuple | None = None
+    limits: str | None = None
+    c_phi: float = 0.1
+    c_u: float = 0.01
+    lost_bound: float = 20.0
+    safety_radius: float = 0.3
+    duration: float | None = None
+    random: RandomSpec = field(default_factory=RandomSpec)
+    rmap: str = "robust"
+    single: bool = False  # one follower's view: one slot per episode, the other followers absent
+
+    def __post_init__(self):
+        if isinstance(self.scenario, str) and self.scenario != "random" and self.scenario not in SCENARIOS:
+            raise ValueError(f"scenario must be 'random' or one of {sorted(SCENARIOS)}, got {self.scenario!r}")
+        if not isinstance(self.scenario, (str, Scenario)):
+            raise ValueError(f"scenario must be a name or a Scenario, got {type(self.scenario).__name__}")
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+        if not (isinstance(self.control_dt, (int, float)) and math.isfinite(self.control_dt) and self.control_dt > 0):
+            raise ValueError(f"control_dt must be > 0 (s), got {self.control_dt!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be an int >= 1, got {self.substeps!r}")
+        if self.limits is not None:
+            get_limits(self.limits)
+        from .control import RMAPS
+
+        if self.rmap not in RMAPS:
+            raise ValueError(f"rmap must be one of {sorted(RMAPS)}, got {self.rmap!r}")
+        for name in ("c_phi", "c_u", "lost_bound", "safety_radius"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.action_scale is not None:
+            sc = tuple(float(x) for x in self.action_scale)
+            if len(sc) != 3 or not all(math.isfinite(x) and x > 0 for x in sc):
+                raise ValueError(f"action_scale must be three numbers > 0, got {self.action_scale!r}")
+        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration must be > 0 (s), got {self.duration!r}")
+
+    @classmethod
+    def from_options(cls, **options) -> EnvConfig:
+        allowed = [f.name for f in fields(cls)]
+        for key in options:
+            if key not in allowed:
+                raise ValueError(f"unknown option {key!r}; allowed options: {allowed}")
+        if isinstance(options.get("random"), dict):
+            rallowed = [f.name for f in fields(RandomSpec)]
+            for key in options["random"]:
+                if key not in rallowed:
+                    raise ValueError(f"unknown random option {key!r}; allowed: {rallowed}")
+            options["random"] = RandomSpec(**options["random"])
+        return cls(**options)
+
+    @property
+    def n_followers(self) -> int:
+        if self.single:
+            return 1
+        if self.scenario == "random":
+            return self.random.n_followers
+        s = self.scenario if isinstance(self.scenario, Scenario) else SCENARIOS[self.scenario]
+        return s.n_followers
+
+    def scale(self) -> np.ndarray:
+        if self.action_scale is not None:
+            return np.asarray(self.action_scale, dtype=float)
+        lim = get_limits("realistic")
+        return np.asarray(lim.speed_max if self.action_mode == "velocity" else lim.force_max, dtype=float)
+
+
+def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
+    """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass)."""
+    from .references import get_path
+
+    path = get_path(spec.paths[rng.integers(len(spec.paths))])
+    n = spec.n_followers
+    for _ in range(200):
+        rho = rng.uniform(*spec.rho_range, size=n)
+        bear = rng.uniform(-math.pi, math.pi, size=n)
+        pts = np.stack([rho * np.cos(bear), rho * np.sin(bear)], -1)
+        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
+        if gaps.min() >= spec.min_slot_gap and rho.min() >= spec.min_slot_gap:
+            break
+    kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
+    slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
+    x0, y0, p0 = (float(v) for v in path.reference(np.array(0.0))[:3])
+    d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
+    lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
+    fol = []
+    for s in slots:
+        ang = s.phibar + (1.0 - s.kappa) * lead[2]
+        for _ in range(100):
+            d, a = rng.uniform(*spec.offset_range), rng.uniform(-math.pi, math.pi)
+            c = np.array([lead[0] + s.rho_d * math.cos(ang) + d * math.cos(a),
+                          lead[1] + s.rho_d * math.sin(ang) + d * math.sin(a)])  # fmt: skip
+            hd = lead[2] + rng.uniform(-0.5, 0.5)
+            p = c - 0.5 * np.array([math.cos(hd), math.sin(hd)])
+            others = [np.array(lead[:2])] + [np.array(f[:2]) for f in fol]
+            if min(np.linalg.norm(p - o) for o in others) > spec.min_slot_gap:
+                break
+        fol.append((float(p[0]), float(p[1]), float(hd), 0.0, 0.0, 0.0))
+    dist = ()
+    if rng.random() < spec.disturbance_prob:
+        t0 = rng.uniform(0.2, 0.8) * spec.duration
+        dist = (Disturbance(t0, t0 + rng.uniform(1.0, 5.0), tuple(rng.uniform(-1, 1, 3) * spec.disturbance_max)),)
+    pch = ()
+    if rng.random() < spec.mass_change_prob:
+        t0 = rng.uniform(0.2, 0.8) * spec.duration
+        f = rng.uniform(*spec.mass_factor_range)
+        pch = (ParamChange(t0, t0 + rng.uniform(2.0, 10.0), (("m11", f), ("m22", f), ("m33", f))),)
+    cur_a = rng.uniform(-math.pi, math.pi)
+    cur = rng.uniform(0, spec.current_max)
+    return Scenario(
+        "random", "random formation", path, slots, lead, tuple(fol), duration=spec.duration, disturbances=dist,
+        param_changes=pch, current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits,
+    )  # fmt: skip
+
+
+@kernel
+def observe(y, t, slots, a, obs, pos_err, min_sep):
+    """Observation table of the module docstring for B x N followers; also |e_xy| and separations."""
+    nb, n = slots.shape[0], slots.shape[1]
+    for b in range(nb):
+        x, yl, phi, u, v, r = y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5]
+        sep = 1e9
+        for j in range(n):
+            o = 6 + 6 * j
+            xi, yi, phii = y[b, o], y[b, o + 1], y[b, o + 2]
+            phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], t[b], phi, r)
+            ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phi, slots[b, j, 0], phi_d, a)
+            psi = jit_wrap_angle(phi - phii)
+            row = obs[b, j]
+            row[0] = ex
+            row[1] = ey
+            row[2] = ephi
+            row[3] = np.sin(psi)
+            row[4] = np.cos(psi)
+            row[5] = y[b, o + 3]
+            row[6] = y[b, o + 4]
+            row[7] = y[b, o + 5]
+            row[8] = u
+            row[9] = v
+            row[10] = r
+            row[11] = slots[b, j, 0]
+            row[12] = np.sin(phi_d)
+            row[13] = np.cos(phi_d)
+            row[14] = dphi_d
+            pos_err[b, j] = np.sqrt(ex * ex + ey * ey)
+            sep = min(sep, np.sqrt((xi - x) ** 2 + (yi - yl) ** 2))
+            for k in range(j + 1, n):
+                q = 6 + 6 * k
+                sep = min(sep, np.sqrt((xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2))
+        min_sep[b] = sep
+
+
+class FormationBatch:
+    """B independent environments of one configuration, stepped together.
+
+    ``reset(seed)`` seeds every environment (env b draws from ``SeedSequence(seed).spawn``),
+    ``step(actions)`` takes actions of shape (B, N, 3) in [-1, 1] and returns
+    ``obs (B, N, OBS_DIM), reward (B, N), terminated (B,), truncated (B,), info`` where info
+    holds per-env/per-follower arrays. Environments that end stay ended until
+    ``reset_envs(mask)``; the wrappers choose when (auto-reset policy).
+    """
+
+    def __init__(self, config: EnvConfig, num_envs: int = 1):
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        self.config = config
+        self.num_envs = int(num_envs)
+        self.n = config.n_followers
+        self.mode = MODE_VELOCITY if config.action_mode == "velocity" else MODE_FORCE
+        self._scale = config.scale()
+        self.h = config.control_dt / config.substeps
+        from .control import RMAPS
+
+        self._rmap = RMAPS[config.rmap]
+        B, N = self.num_envs, self.n
+        self.y = np.zeros((B, 6 + 6 * N))
+        self.t = np.zeros(B)
+        self.steps = np.zeros(B, dtype=np.int64)
+        self.max_steps = np.zeros(B, dtype=np.int64)
+        self.slots = np.zeros((B, N, 4))
+        self.path_params = np.zeros((B, 6))
+        self.pwin = np.ones((B, 1, 11))
+        self.pwin[:, :, :2] = 0.0
+        self.dwin = np.zeros((B, 1, 5))
+        self.cur = np.zeros((B, 2))
+        self.obs = np.zeros((B, N, OBS_DIM), dtype=np.float32)
+        self.pos_err = np.zeros((B, N))
+        self.min_sep = np.zeros(B)
+        self.aux = np.zeros((B, N + 1, N_AUX))
+        self.done = np.ones(B, dtype=bool)
+        self.scenarios: list = [None] * B
+        self._rngs = [np.random.default_rng() for _ in range(B)]
+        self._ok = np.ones(B, dtype=bool)
+        self._paths: list = [None] * B
+        self._started = False
+        self.step_limit = None  # optional cap on steps per episode (Gymnasium's max_episode_steps)
+
+    # ------------------------------------------------------------------ set-up
+    def seed(self, seed=None):
+        ss = np.random.SeedSequence(seed)
+        self._rngs = [np.random.default_rng(s) for s in ss.spawn(self.num_envs)]
+
+    def _scenario_for(self, b) -> Scenario:
+        cfg = self.config
+        if cfg.scenario == "random":
+            s = random_scenario(self._rngs[b], cfg.random, cfg.limits or "none")
+        else:
+            s = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
+        if cfg.single and s.n_followers > 1:
+            k = int(self._rngs[b].integers(s.n_followers))
+            s = s.with_options(slots=(s.slots[k],), followers0=(s.followers0[k],))
+        if cfg.limits is not None and s.limits != cfg.limits:
+            s = s.with_options(limits=cfg.limits)
+        if cfg.duration is not None:
+            s = s.with_options(duration=cfg.duration)
+        return s
+
+    def reset(self, seed=None, scenarios=None):
+        if seed is not None or not self._started:
+            self.seed(seed)
+        self._started = True
+        self.reset_envs(np.ones(self.num_envs, dtype=bool), scenarios)
+        return self.obs.copy()
+
+    def reset_envs(self, mask, scenarios=None):
+        """Start a new episode in every env where ``mask`` is True (draws from that env's RNG).
+
+        ``scenarios`` optionally maps env index -> Scenario to use instead of the configured one.
+        """
+        idx = np.flatnonzero(mask)
+        scenarios = scenarios or {}
+        new = {b: scenarios[b] if b in scenarios else self._scenario_for(b) for b in idx}
+        self._grow_windows(max((len(s.param_changes) for s in new.values()), default=1),
+                           max((len(s.disturbances) for s in new.values()), default=1))  # fmt: skip
+        for b, s in new.items():
+            if s.n_followers != self.n:
+                raise ValueError(f"scenario {s.name!r} has {s.n_followers} followers, the env was built for {self.n}")
+            self.scenarios[b] = s
+            self.y[b, :6] = s.leader0
+            self.y[b, 6:] = np.concatenate([np.asarray(f, float) for f in s.followers0])
+            self.t[b] = 0.0
+            self.steps[b] = 0
+            self.max_steps[b] = int(round(s.duration / self.config.control_dt))
+            if self.step_limit is not None:
+                self.max_steps[b] = min(self.max_steps[b], int(self.step_limit))
+            self.slots[b] = [[sl.rho_d, sl.phibar, sl.kappa, sl.omega_s] for sl in s.slots]
+            self._paths[b] = s.path
+            self.path_params[b] = s.path.params if isinstance(s.path, RadialPath) else np.nan
+            self.pwin[b] = 1.0
+            self.pwin[b, :, :2] = 0.0  # inactive rows: empty window [0, 0)
+            for w, pc in enumerate(s.param_changes):
+                self.pwin[b, w] = pc.row()
+            self.dwin[b] = 0.0
+            for w, d in enumerate(s.disturbances):
+                self.dwin[b, w] = d.row()
+            self.cur[b] = s.current
+        self.done[idx] = False
+        s0 = self.scenarios[0]
+        self._fmax, self._vmax = (x.astype(float) for x in (get_limits(s0.limits).force_array(),
+                                                             get_limits(s0.limits).speed_array()))  # fmt: skip
+        g = s0.gains
+        self._gains = np.array([*g.k, *g.K, *g.gamma, g.a], dtype=float)
+        self._c_nom = s0.vehicle.coefficients()
+        observe(self.y, self.t, self.slots, g.a, self.obs, self.pos_err, self.min_sep)
+        np.clip(self.obs, OBS_LOW, OBS_HIGH, out=self.obs)
+
+    def _grow_windows(self, n_p, n_d):
+        B = self.num_envs
+        if n_p > self.pwin.shape[1]:
+            extra = np.ones((B, n_p - self.pwin.shape[1], 11))
+            extra[:, :, :2] = 0.0
+            self.pwin = np.concatenate([self.pwin, extra], 1)
+        if n_d > self.dwin.shape[1]:
+            self.dwin = np.concatenate([self.dwin, np.zeros((B, n_d - self.dwin.shape[1], 5))], 1)
+
+    # ------------------------------------------------------------------ stepping
+    def _reference(self):
+        k = np.arange(2 * self.config.substeps + 1) * (0.5 * self.h)
+        tt = self.t[:, None] + k[None, :]
+        if not np.isnan(self.path_params).any():
+            pp = self.path_params
+            return reference_table(*radial_derivatives(tt, *(pp[:, i : i + 1] for i in range(6))))
+        return np.stack([self._paths[b].reference(tt[b]) for b in range(self.num_envs)])
+
+    def step(self, actions):
+        if not self._started:
+            raise RuntimeError("step() called before reset()")
+        a = np.asarray(actions)
+        if a.shape != (self.num_envs, self.n, 3):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.n, 3)}, got {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+            raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
+        a = a.astype(float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions must be finite (got NaN or inf)")
+        if np.any(self.done):
+            raise RuntimeError("step() on an environment whose episode has ended: reset it first")
+        clipped = np.any(np.abs(a) > 1.0, axis=-1)
+        a = np.clip(a, -1.0, 1.0)
+        u_in = a * self._scale
+        prev_obs = self.obs.copy()
+        advance(self.y, self.t, self._reference(), u_in, self.mode, self._gains, self._rmap, self._c_nom,
+                self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h, self.config.substeps,
+                self.aux, self._ok)  # fmt: skip
+        self.t += self.config.control_dt
+        self.steps += 1
+        numerical = ~self._ok | ~np.all(np.isfinite(self.y), axis=1)
+        observe(self.y, self.t, self.slots, self._gains[9], self.obs, self.pos_err, self.min_sep)
+        numerical |= ~np.all(np.isfinite(self.obs), axis=(1, 2))
+        self.obs[numerical] = prev_obs[numerical]  # never NaN in an observation
+        np.clip(self.obs, OBS_LOW, OBS_HIGH, out=self.obs)
+        c = self.config
+        ex, ey, ephi = self.obs[..., 0], self.obs[..., 1], self.obs[..., 2]
+        r_pos = -(ex.astype(float) ** 2 + ey**2)
+        r_phi = -c.c_phi * ephi.astype(float) ** 2
+        r_u = -c.c_u * np.sum(a * a, axis=-1)
+        reward = r_pos + r_phi + r_u
+        reward[numerical] = -(c.lost_bound**2)
+        lost = np.any(self.pos_err > c.lost_bound, axis=1) & ~numerical
+        collision = (self.min_sep < c.safety_radius) & ~numerical
+        terminated = lost | collision | numerical
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        self.done |= terminated | truncated
+        gm = self._gains
+        info = {
+            "reward_position": r_pos, "reward_heading": r_phi, "reward_action": r_u,
+            "U2": 0.5 * (ex**2 + ey**2) + gm[9] * gm[8] * ephi**2 / (2 * gm[7]),
+            "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),
+            "action_clipped": clipped, "numerical_error": numerical, "formation_lost": lost,
+            "collision": collision, "position_error": self.pos_err.copy(), "min_separation": self.min_sep.copy(),
+            "t": self.t.copy(),
+        }  # fmt: skip
+        return self.obs.copy(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ snapshots
+    def snapshot(self, b: int = 0) -> dict:
+        """What a renderer needs of env b: poses, slot points, reference path."""
+        n = self.n
+        poses = np.concatenate([self.y[b, None, :3], self.y[b, 6:].reshape(n, 6)[:, :3]])
+        x, yl, phi = self.y[b, :3]
+        rho, bar, kap, om = self.slots[b].T
+        ang = bar + om * self.t[b] - kap * phi + phi
+        slots = np.stack([x + rho * np.cos(ang), yl + rho * np.sin(ang)], -1)
+        tp = np.linspace(0, self.scenarios[b].duration, 600)
+        path = self._paths[b].reference(tp)[:, :2]
+        return {"t": float(self.t[b]), "poses": poses, "slots": slots, "path": path, "a": float(self._gains[9])}

@@ -1,0 +1,133 @@
+"""Gymnasium views: one follower (``AUVFormation-v0``) and its natively batched vector env.
+
+``AUVFormation-v0`` is one follower's view of the ParallelEnv: the same 15-float observation
+and 3-float action. Each episode draws the scenario (``scenario="random"``, default) or one
+slot of a named scenario (``scenario="F1"``); the other followers are absent, which changes
+nothing for this follower since its observation holds only itself, the leader and its slot.
+A policy trained here drops into any follower of the ParallelEnv unchanged.
+
+Options: those of :class:`auvform_env.batch.EnvConfig`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from .batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+
+_INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped")
+_ENV_INFO_KEYS = ("U1_leader", "numerical_error", "formation_lost", "collision", "t")
+
+
+def _config(options) -> EnvConfig:
+    options = dict(options)
+    options.setdefault("scenario", "random")
+    options["single"] = True
+    if options["scenario"] == "random":
+        rnd = options.get("random", {})
+        if isinstance(rnd, dict):
+            options["random"] = {**rnd, "n_followers": 1}
+    return EnvConfig.from_options(**options)
+
+
+class AUVFormationEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+
+    def __init__(self, render_mode=None, **options):
+        if render_mode not in (None, "rgb_array", "human"):
+            raise ValueError(f"render_mode must be one of [None, 'rgb_array', 'human'], got {render_mode!r}")
+        self.config = _config(options)
+        self.batch = FormationBatch(self.config, 1)
+        self.observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.render_mode = render_mode
+        self._renderer = None
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None or not self.batch._started:
+            # one generator per env, derived from gymnasium's seeded np_random
+            self.batch.seed(int(self.np_random.integers(2**63)))
+            self.batch._started = True
+        self.batch.reset_envs(np.ones(1, bool))
+        return self.batch.obs[0, 0].copy(), {"scenario": self.batch.scenarios[0].name}
+
+    def step(self, action):
+        obs, rew, term, trunc, info = self.batch.step(np.asarray(action)[None, None])
+        out = {k: info[k][0, 0].item() for k in _INFO_KEYS}
+        out.update({k: info[k][0].item() for k in _ENV_INFO_KEYS})
+        return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode")
+            return None
+        from .rendering_env import FrameRenderer
+
+        if self._renderer is None:
+            self._renderer = FrameRenderer(human=self.render_mode == "human")
+        frame = self._renderer.draw(self.batch.snapshot(0))
+        return None if self.render_mode == "human" else frame
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class AUVFormationVectorEnv(VectorEnv):
+    """B single-follower environments stepped by one batched call (next-step autoreset)."""
+
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, render_mode=None, max_episode_steps=None, **options):
+        self.config = _config(options)
+        self.batch = FormationBatch(self.config, num_envs)
+        self.batch.step_limit = max_episode_steps
+        self.num_envs = num_envs
+        self.render_mode = render_mode
+        self.single_observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            if isinstance(seed, (list, tuple)):
+                raise ValueError("seed must be one int for the batched env (each env is derived from it)")
+        obs = self.batch.reset(seed=seed)
+        self._autoreset[:] = False
+        return obs[:, 0].copy(), {}
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs, 3):
+            raise ValueError(f"actions must have shape {(self.num_envs, 3)}, got {actions.shape}")
+        act = actions.reshape(self.num_envs, 1, 3).copy()
+        reset_now = self._autoreset.copy()
+        if reset_now.any():
+            act[reset_now] = 0.0
+            self.batch.done[reset_now] = False  # stepped once more below, then reset
+        obs, rew, term, trunc, info = self.batch.step(act)
+        if reset_now.any():
+            self.batch.reset_envs(reset_now)
+            obs[reset_now] = self.batch.obs[reset_now]
+            rew[reset_now] = 0.0
+            term[reset_now] = False
+            trunc[reset_now] = False
+            self.batch.done[reset_now] = False
+        self._autoreset = term | trunc
+        out = {k: info[k][:, 0] for k in _INFO_KEYS}
+        out.update({k: info[k] for k in _ENV_INFO_KEYS})
+        return obs[:, 0], rew[:, 0], term, trunc, out
+
+    def render(self):
+        from .rendering_env import FrameRenderer
+
+        if not hasattr(self, "_renderer"):
+            self._renderer = FrameRenderer()
+        return (self._renderer.draw(self.batch.snapshot(0)),)

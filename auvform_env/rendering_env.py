@@ -1,0 +1,63 @@
+"""Frame renderer for the environments: draws a :meth:`FormationBatch.snapshot`.
+
+matplotlib is imported lazily, so the environments import without it being loaded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class FrameRenderer:
+    def __init__(self, human=False, size=(6, 6), dpi=80):
+        import matplotlib
+
+        if not human:
+            matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        self._plt = plt
+        self.human = human
+        self.fig, self.ax = plt.subplots(figsize=size, dpi=dpi)
+        self._trail = []
+
+    def draw(self, snap: dict):
+        ax = self.ax
+        ax.clear()
+        poses, slots, path = snap["poses"], snap["slots"], snap["path"]
+        self._trail.append(poses[:, :2].copy())
+        if snap["t"] == 0.0:
+            self._trail = [poses[:, :2].copy()]
+        trail = np.array(self._trail)
+        ax.plot(path[:, 0], path[:, 1], color="green", lw=1, label="reference")
+        ax.plot(trail[:, 0, 0], trail[:, 0, 1], color="magenta", lw=1)
+        for j in range(1, poses.shape[0]):
+            ax.plot(trail[:, j, 0], trail[:, j, 1], color="tab:blue", lw=0.8)
+            ax.plot([poses[0, 0], poses[j, 0]], [poses[0, 1], poses[j, 1]], color="red", lw=0.8)
+        ax.scatter(slots[:, 0], slots[:, 1], marker="x", color="red", s=25, label="slots")
+        for j, (x, y, phi) in enumerate(poses):
+            c = "magenta" if j == 0 else "tab:blue"
+            ax.arrow(x, y, 0.8 * np.cos(phi), 0.8 * np.sin(phi), head_width=0.35, color=c, length_includes_head=True)
+        ax.set_aspect("equal")
+        ax.set_xlim(path[:, 0].min() - 6, path[:, 0].max() + 6)
+        ax.set_ylim(path[:, 1].min() - 6, path[:, 1].max() + 6)
+        ax.set_title(f"t = {snap['t']:.2f} s")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        self.fig.canvas.draw()
+        frame = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+        if self.human:
+            self._plt.pause(0.001)
+        return frame
+
+    def close(self):
+        self._plt.close(self.fig)
+
+
+def save_gif(frames, path, fps=10):
+    """Write RGB frames (list of HxWx3 uint8) to an animated GIF with matplotlib's Pillow writer."""
+    from PIL import Image
+
+    imgs = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=int(1000 / fps), loop=0)
+    return path
