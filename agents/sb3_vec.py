@@ -1,0 +1,73 @@
+"""Stable-Baselines3 ``VecEnv`` over :class:`FormationBatch` with parameter sharing.
+
+Every follower of every scenario is one SB3 environment: num_envs = B x N. Episodes end for
+all followers of a scenario together; the scenario is then reset in the same step (SB3's
+convention) and each of its followers gets ``terminal_observation`` and
+``TimeLimit.truncated`` in its info, so PPO bootstraps truncated episodes correctly (the
+SuperSuit route gets both wrong). ``seed(s)`` seeds the next reset, as SB3 expects.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from auvform_env.batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+
+
+class FormationVecEnv(VecEnv):
+    def __init__(self, config: EnvConfig, num_scenarios: int = 8):
+        self.batch = FormationBatch(config, num_scenarios)
+        self.n = self.batch.n
+        obs_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        act_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        super().__init__(num_scenarios * self.n, obs_space, act_space)
+        self._actions = None
+        self._next_seed = None
+
+    def seed(self, seed=None):
+        self._next_seed = seed
+        return [seed] * self.num_envs
+
+    def reset(self):
+        obs = self.batch.reset(seed=self._next_seed)
+        self._next_seed = None
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return obs.reshape(-1, OBS_DIM)
+
+    def step_async(self, actions):
+        self._actions = np.asarray(actions)
+
+    def step_wait(self):
+        B, N = self.batch.num_envs, self.n
+        obs, rew, term, trunc, info = self.batch.step(self._actions.reshape(B, N, 3))
+        ended = term | trunc
+        infos = [{} for _ in range(self.num_envs)]
+        if ended.any():
+            final = obs.copy()
+            self.batch.reset_envs(ended)
+            obs[ended] = self.batch.obs[ended]
+            for b in np.flatnonzero(ended):
+                for j in range(N):
+                    infos[b * N + j] = {
+                        "terminal_observation": final[b, j],
+                        "TimeLimit.truncated": bool(trunc[b] and not term[b]),
+                        "position_error": float(info["position_error"][b, j]),
+                    }
+        return obs.reshape(-1, OBS_DIM), rew.reshape(-1).astype(np.float32), np.repeat(ended, N), infos
+
+    def close(self):
+        pass
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None):
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *args, indices=None, **kwargs):
+        raise AttributeError(f"FormationVecEnv has no per-environment method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
