@@ -28,6 +28,10 @@ def _register():
 
 _register()
 
+# Import the submodule now: importing it later would rebind ``auvform_env.parallel_env`` (this
+# package attribute) from the function below to the submodule, breaking every later call.
+from . import parallel_env as _parallel_env_module  # noqa: E402, F401
+
 
 def parallel_env(scenario="F1", render_mode=None, **options):
     """PettingZoo ParallelEnv (followers are the agents); see :mod:`auvform_env.parallel_env`."""

@@ -130,6 +130,7 @@ def trajectory_metrics(traj, settle_tol: float = DEFAULT_SETTLE_TOL) -> dict:
         absf = np.where(fin, np.abs(f), -np.inf)
         peak = absf.max(axis=0) if t.size else np.full(3, -np.inf)
         rms = [_rms(f[:, k]) for k in range(3)]
+        rms = None if all(x is None for x in rms) else rms
         f2 = np.sum(f * f, axis=1)
         fnorm = np.sqrt(f2)
         nonfinite = ~np.all(np.isfinite(poses[:, v, :]), axis=1)
@@ -145,7 +146,7 @@ def trajectory_metrics(traj, settle_tol: float = DEFAULT_SETTLE_TOL) -> dict:
             "steady_rms_m": _rms(pos_err[steady, v]),
             "steady_rms_heading_rad": _rms(errors[steady, v, 2]),
             "peak_position_error_m": _num(np.nanmax(pos_err[:, v])) if np.isfinite(pos_err[:, v]).any() else None,
-            "peak_force": [_num(p) for p in peak],
+            "peak_force": _vec(peak),
             "rms_force": rms,
             "control_effort": _trapezoid(f2, t),
             "mean_force_norm": _num(np.mean(fnorm[np.isfinite(fnorm)])) if np.isfinite(fnorm).any() else None,

@@ -94,7 +94,8 @@ class AUVFormationParallelEnv(ParallelEnv):
 
         if self._renderer is None:
             self._renderer = FrameRenderer(human=self.render_mode == "human")
-        return self._renderer.draw(self.batch.snapshot(0))
+        frame = self._renderer.draw(self.batch.snapshot(0))
+        return None if self.render_mode == "human" else frame
 
     def close(self):
         if self._renderer is not None:

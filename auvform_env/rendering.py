@@ -194,6 +194,14 @@ def _clip_with_inset(ax, t, ys, colours, t_tr, floor, names, units):
     return _peak_note(t, ys, names, units)
 
 
+def _break_wraps(angle):
+    """Copy of a wrapped angle with NaN at the (-pi, pi] wrap jumps, so no vertical lines are drawn."""
+    y = np.array(angle, float)
+    jump = np.flatnonzero(np.abs(np.diff(y)) > np.pi)
+    y[jump + 1] = np.nan
+    return y
+
+
 def plot_errors(traj, axes=None, settle_tol: float = 0.05):
     """Fig. 5: per vehicle, the leader's (x - x_d, y - y_d, phi - phi_d) and the followers' (e_x, e_y, e_phi).
 
@@ -215,9 +223,9 @@ def plot_errors(traj, axes=None, settle_tol: float = 0.05):
             labs, short = ("x - x_d (m)", "y - y_d (m)", "phi - phi_d (rad)"), ("x - x_d", "y - y_d", "phi - phi_d")
         else:
             labs, short = ("e_x (m)", "e_y (m)", "e_phi (rad)"), ("e_x", "e_y", "e_phi")
-        ys = [E[:, j, k] for k in range(3)]
-        for k in range(3):
-            ax.plot(t, ys[k], color=COMPONENT_COLOURS[k], lw=1.0, label=labs[k])
+        ys = [E[:, j, 0], E[:, j, 1], _break_wraps(E[:, j, 2])]
+        for k in range(3):  # heading drawn beneath the position errors
+            ax.plot(t, ys[k], color=COMPONENT_COLOURS[k], lw=1.0, label=labs[k], zorder=2.2 if k < 2 else 2.0)
         ax.axhline(0.0, color="0.5", lw=0.5)
         for s in (-settle_tol, settle_tol):
             ax.axhline(s, color="0.3", lw=0.6, ls=":")

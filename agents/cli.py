@@ -1,0 +1,297 @@
+"""The ``auvform`` command line: list scenarios, simulate one, build the acceptance table, run the demo.
+
+::
+
+    auvform scenarios [--json]
+    auvform simulate NAME [--out DIR] [--duration S] [--law paper|three-input]
+                          [--limits none|realistic] [--rmap robust|exact|printed]
+    auvform table [--limits none,realistic] [--law paper,three-input] [--out FILE.md]
+    auvform demo [--out DIR]
+
+Heavy imports (numba kernels, matplotlib; torch never at module level) happen inside the
+sub-commands, so ``auvform --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+LAW_CHOICES = ("three-input", "paper")
+LIMIT_CHOICES = ("none", "realistic")
+RMAP_CHOICES = ("robust", "exact", "printed")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _registry():
+    from auvform_env.scenarios import SCENARIOS
+
+    return SCENARIOS
+
+
+def _check_scenario(parser: argparse.ArgumentParser, name: str):
+    reg = _registry()
+    if name not in reg:
+        parser.error(f"unknown scenario {name!r}; allowed names: {', '.join(reg)}")
+    return reg[name]
+
+
+def _csv_choices(allowed):
+    def parse(text: str):
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        bad = [s for s in items if s not in allowed]
+        if bad or not items:
+            raise argparse.ArgumentTypeError(f"choose from {', '.join(allowed)} (comma separated), got {text!r}")
+        return items
+
+    return parse
+
+
+def _fmt(x, spec=".3g", none="-"):
+    return none if x is None else format(x, spec)
+
+
+def _fmt_force(v):
+    """Compact F_u/F_v/tau_r triple: 66.8k/19.6k/1.02k."""
+    if v is None:
+        return "-"
+
+    def one(x):
+        if x is None:
+            return "-"
+        a = abs(x)
+        if a >= 1e6:
+            return f"{x / 1e6:.3g}M"
+        if a >= 1e3:
+            return f"{x / 1e3:.3g}k"
+        return f"{x:.3g}"
+
+    return "/".join(one(x) for x in v)
+
+
+def _fmt_diverged(summary):
+    if not summary["diverged"]:
+        return "no"
+    t = summary["diverged_time_s"]
+    return "yes" if t is None else f"yes @ {t:.2f} s"
+
+
+def run_scenario(name, out_dir, law="three-input", limits=None, rmap="robust", duration=None, quiet=False):
+    """Simulate ``name`` with the analytic controllers; write metrics.json and the four figures to ``out_dir``.
+
+    Returns the metrics dict written (``trajectory_metrics`` plus the run's settings and wall times).
+    """
+    from auvform_env.metrics import trajectory_metrics
+    from auvform_env.rendering import save_paper_figures
+    from auvform_env.scenarios import get_scenario
+    from baselines.closed_loop import DEFAULT_H, simulate
+
+    def say(msg):
+        if not quiet:
+            print(msg, flush=True)
+
+    scenario = get_scenario(name)
+    limits = limits or scenario.limits
+    duration = float(duration if duration is not None else scenario.duration)
+    wall = {}
+    say(f"[{name}] loading/compiling the closed-loop kernel ...")
+    t0 = time.perf_counter()
+    simulate(scenario, law=law, rmap=rmap, limits=limits, duration=4 * DEFAULT_H)  # warm-up (numba compile/cache)
+    wall["compile_s"] = time.perf_counter() - t0
+    say(f"[{name}]   done in {wall['compile_s']:.2f} s; simulating {duration:g} s (law {law}, limits {limits}) ...")
+    t0 = time.perf_counter()
+    traj = simulate(scenario, law=law, rmap=rmap, limits=limits, duration=duration)
+    wall["simulate_s"] = time.perf_counter() - t0
+    say(f"[{name}]   done in {wall['simulate_s']:.2f} s; scoring and plotting ...")
+    t0 = time.perf_counter()
+    metrics = trajectory_metrics(traj)
+    wall["metrics_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    figures = save_paper_figures(traj, out_dir)
+    wall["plot_s"] = time.perf_counter() - t0
+    say(f"[{name}]   done in {wall['plot_s']:.2f} s")
+    result = {
+        "scenario": name,
+        "description": scenario.description,
+        "figure": scenario.figure,
+        "controller": traj.controller,
+        "law": law,
+        "limits": limits,
+        "rmap": rmap,
+        "duration_s": duration,
+        "h_s": DEFAULT_H,
+        "wall_time_s": wall,
+        "figures": [os.path.basename(p) for p in figures],
+        **metrics,
+    }
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
+        json.dump(result, fh, indent=2)
+    return result
+
+
+def vehicle_table(metrics: dict) -> str:
+    """Plain-text per-vehicle table of a metrics dict."""
+    names = [k for k in metrics if k == "leader" or k.startswith("follower_")]
+    head = f"{'vehicle':<12}{'settle (s)':>11}{'steady RMS (m)':>16}{'peak |F| Fu/Fv/tau':>24}{'min sep (m)':>13}"
+    lines = [head, "-" * len(head)]
+    for n in names:
+        m = metrics[n]
+        lines.append(
+            f"{n:<12}{_fmt(m['settling_time_s'], '.3f', 'never'):>11}{_fmt(m['steady_rms_m'], '.2e'):>16}"
+            f"{_fmt_force(m['peak_force']):>24}{_fmt(m['min_separation_m'], '.3f'):>13}"
+        )
+    s = metrics["summary"]
+    lines.append(
+        f"summary: max settle {_fmt(s['max_settling_time_s'], '.3f', 'never')} s, "
+        f"max steady RMS {_fmt(s['max_steady_rms_m'], '.2e')} m, "
+        f"min separation {_fmt(s['min_separation_m'], '.3f')} m, diverged {_fmt_diverged(s)}"
+    )
+    return "\n".join(lines)
+
+
+TABLE_HEADER = (
+    "| scenario | limits | law | settle max (s) | steady RMS max (m) | leader peak F | follower peak F (max) "
+    "| leader RMS F | follower RMS F (max) | min sep (m) | diverged |"
+)
+
+
+def table_row(name, limits, law, summary) -> str:
+    s = summary
+    return (
+        f"| {name} | {limits} | {law} | {_fmt(s['max_settling_time_s'], '.2f', 'never')} "
+        f"| {_fmt(s['max_steady_rms_m'], '.2e')} | {_fmt_force(s['leader_peak_force'])} "
+        f"| {_fmt_force(s['max_follower_peak_force'])} | {_fmt_force(s['leader_rms_force'])} "
+        f"| {_fmt_force(s['max_follower_rms_force'])} | {_fmt(s['min_separation_m'], '.2f')} | {_fmt_diverged(s)} |"
+    )
+
+
+def acceptance_table(limits=LIMIT_CHOICES, laws=LAW_CHOICES, rmap="robust", progress=None) -> str:
+    """Markdown table over every registered scenario x ``limits`` x ``laws`` (analytic controllers)."""
+    from auvform_env.metrics import trajectory_metrics
+    from baselines.closed_loop import simulate
+
+    reg = _registry()
+    lines = [
+        "Forces are F_u/F_v/tau_r (N, N, N m); settle = time after which the position error stays under 0.05 m;",
+        "steady RMS over the last third of the run; min sep = closest approach of any two vehicles.",
+        "",
+        TABLE_HEADER,
+        "|" + "---|" * TABLE_HEADER.count(" | ") + "---|",
+    ]
+    for name, scenario in reg.items():
+        for lim in limits:
+            for law in laws:
+                t0 = time.perf_counter()
+                traj = simulate(scenario, law=law, rmap=rmap, limits=lim)
+                lines.append(table_row(name, lim, law, trajectory_metrics(traj)["summary"]))
+                if progress:
+                    progress(f"{name:<12} limits {lim:<9} law {law:<11} {time.perf_counter() - t0:6.2f} s")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- sub-commands
+
+
+def cmd_scenarios(args, parser):
+    reg = _registry()
+    if args.json:
+        print(json.dumps([s.summary() for s in reg.values()], indent=2))
+        return 0
+    w = max(len(n) for n in reg)
+    pw = max(len(s.path.name) for s in reg.values())
+    print(f"{'name':<{w}}  {'path':<{pw}}  N  {'paper':<17}  what it tests")
+    for name, s in reg.items():
+        print(f"{name:<{w}}  {s.path.name:<{pw}}  {s.n_followers}  {s.figure or '-':<17}  {s.description}")
+    return 0
+
+
+def cmd_simulate(args, parser):
+    _check_scenario(parser, args.name)
+    if args.duration is not None and not args.duration > 0:
+        parser.error(f"--duration must be > 0 (s), got {args.duration!r}")
+    out = args.out or os.path.join("out", args.name)
+    t0 = time.perf_counter()
+    m = run_scenario(args.name, out, law=args.law, limits=args.limits, rmap=args.rmap, duration=args.duration)
+    print()
+    print(vehicle_table(m))
+    print(f"\nwrote {os.path.join(out, 'metrics.json')} and {', '.join(m['figures'])} in {out}/")
+    print(f"total wall time {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def cmd_table(args, parser):
+    def progress(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    text = acceptance_table(args.limits, args.law, args.rmap, progress=progress)
+    print(text)
+    if args.out:
+        d = os.path.dirname(args.out)
+        if d:
+            os.makedirs(d, exist_ok=True)
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
+        print(f"\nwrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def demo_runs():
+    """(scenario, law, limits) triples of the demo; extend here (e.g. learned vs baseline)."""
+    return [("F1", "three-input", "none"), ("F1", "paper", "none")]
+
+
+def cmd_demo(args, parser):
+    for name, law, limits in demo_runs():
+        out = os.path.join(args.out, f"{name}-{law}-{limits}")
+        m = run_scenario(name, out, law=law, limits=limits)
+        print(vehicle_table(m))
+        print(f"-> figures and metrics.json in {out}/\n")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="auvform", description="Leader-follower AUV formation control (Khalaji & Zahedifar)"
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("scenarios", help="list the registered scenarios")
+    s.add_argument("--json", action="store_true", help="print every scenario's summary as JSON")
+    s.set_defaults(func=cmd_scenarios, subparser=s)
+
+    s = sub.add_parser("simulate", help="simulate one scenario with the analytic controllers")
+    s.add_argument("name", metavar="NAME", help="registered scenario name (see `auvform scenarios`)")
+    s.add_argument("--out", default=None, help="output directory (default out/NAME)")
+    s.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    s.add_argument("--law", choices=LAW_CHOICES, default="three-input", help="follower law (default three-input)")
+    s.add_argument("--limits", choices=LIMIT_CHOICES, default=None, help="actuator limits (default: the scenario's)")
+    s.add_argument("--rmap", choices=RMAP_CHOICES, default="robust", help="leader Eq. 10 r map (default robust)")
+    s.set_defaults(func=cmd_simulate, subparser=s)
+
+    s = sub.add_parser("table", help="acceptance table: every scenario x limits x law, as Markdown")
+    s.add_argument("--limits", type=_csv_choices(LIMIT_CHOICES), default=list(LIMIT_CHOICES), help="none,realistic")
+    s.add_argument("--law", type=_csv_choices(LAW_CHOICES), default=list(LAW_CHOICES), help="three-input,paper")
+    s.add_argument("--rmap", choices=RMAP_CHOICES, default="robust")
+    s.add_argument("--out", default=None, help="also write the table to this Markdown file")
+    s.set_defaults(func=cmd_table, subparser=s)
+
+    s = sub.add_parser("demo", help="simulate F1 with both analytic laws and write figures and metrics")
+    s.add_argument("--out", default="demo", help="output directory (default demo/)")
+    s.set_defaults(func=cmd_demo, subparser=s)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return args.func(args, args.subparser)  # the sub-parser, so errors print its usage
+
+
+if __name__ == "__main__":
+    sys.exit(main())
