@@ -40,6 +40,11 @@ class Slot:
             raise ValueError(f"Slot.rho_d must be > 0 (m), got {self.rho_d!r}")
 
 
+def _check_window(obj, cls):
+    if not (math.isfinite(obj.t0) and math.isfinite(obj.t1) and obj.t1 > obj.t0 >= 0):
+        raise ValueError(f"{cls}.t0, {cls}.t1 must be finite with 0 <= t0 < t1 (s), got t0={obj.t0!r}, t1={obj.t1!r}")
+
+
 @dataclass(frozen=True)
 class Disturbance:
     """Additive force on every vehicle, (F_u, F_v, tau_r) in N, N, N m, for t0 <= t < t1."""
@@ -47,6 +52,13 @@ class Disturbance:
     t0: float
     t1: float
     force: tuple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        _check_window(self, "Disturbance")
+        f = tuple(float(x) for x in self.force)
+        if len(f) != 3 or not all(math.isfinite(x) for x in f):
+            raise ValueError(f"Disturbance.force must be three finite numbers (N, N, N m), got {self.force!r}")
+        object.__setattr__(self, "force", f)
 
     def row(self):
         return [self.t0, self.t1, *self.force]
@@ -65,6 +77,7 @@ class ParamChange:
     factors: tuple = ()  # ((name, factor), ...)
 
     def __post_init__(self):
+        _check_window(self, "ParamChange")
         for name, fac in self.factors:
             if name not in COEFF_NAMES:
                 raise ValueError(f"ParamChange factor name must be one of {COEFF_NAMES}, got {name!r}")

@@ -174,7 +174,7 @@ def _pack(scenarios, law: str, rmap: str, limits: str | None):
         raise ValueError("scenarios of one batch must have the same number of followers")
     g = scenarios[0].gains
     veh = scenarios[0].vehicle
-    lim = get_limits(limits or scenarios[0].limits)
+    lim = get_limits(scenarios[0].limits if limits is None else limits)
     y0 = np.array(
         [np.concatenate([s.leader0, *[np.r_[f, s.leader0[2]] for f in s.followers0]]) for s in scenarios],
         dtype=float,
@@ -283,7 +283,7 @@ def simulate_batch(
                 info={
                     "law": law,
                     "rmap": rmap,
-                    "limits": limits or s.limits,
+                    "limits": s.limits if limits is None else limits,
                     "h": h,
                     "phi_ref": Y[b, :, 6:].reshape(n_rec, n, 7)[:, :, 6],
                 },

@@ -213,3 +213,28 @@ def test_bad_param_change_rejected():
         ParamChange(0.0, 1.0, (("mass", 2.0),))
     with pytest.raises(ValueError, match=r"ParamChange factor for m11 must be > 0"):
         ParamChange(0.0, 1.0, (("m11", 0.0),))
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(t0=5.0, t1=1.0), "Disturbance.t0"),
+        (dict(t0=1.0, t1=2.0, force=(float("nan"), 0.0, 0.0)), "Disturbance.force"),
+        (dict(t0=-1.0, t1=2.0), "Disturbance.t0"),
+    ],
+)
+def test_bad_disturbance_window_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        Disturbance(**kwargs)
+
+
+def test_bad_param_change_window_names_the_field():
+    with pytest.raises(ValueError, match=r"ParamChange\.t0"):
+        ParamChange(3.0, 3.0, (("m11", 2.0),))
+
+
+def test_empty_limits_string_is_rejected_not_defaulted():
+    from baselines.closed_loop import simulate
+
+    with pytest.raises(ValueError, match="limits must be one of"):
+        simulate("F1", limits="", duration=0.01)
