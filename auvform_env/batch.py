@@ -145,8 +145,14 @@ class EnvConfig:
             sc = tuple(float(x) for x in self.action_scale)
             if len(sc) != 3 or not all(math.isfinite(x) and x > 0 for x in sc):
                 raise ValueError(f"action_scale must be three numbers > 0, got {self.action_scale!r}")
-        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
+        if self.duration is not None and not (
+            isinstance(self.duration, (int, float)) and math.isfinite(self.duration) and self.duration > 0
+        ):
             raise ValueError(f"duration must be > 0 (s), got {self.duration!r}")
+        if not isinstance(self.single, bool):
+            raise ValueError(f"single must be True or False, got {self.single!r}")
+        if not isinstance(self.random, RandomSpec):
+            raise ValueError(f"random must be a RandomSpec or a dict of its fields, got {type(self.random).__name__}")
 
     @classmethod
     def from_options(cls, **options) -> EnvConfig:

@@ -11,6 +11,7 @@ import numpy as np
 
 from auvform_env.batch import EnvConfig
 from auvform_env.control import velocity_loop
+from auvform_env.dynamics import wrap_angle
 from auvform_env.formation import leader_feedforward
 from auvform_env.params import Gains, VehicleParams
 
@@ -53,7 +54,7 @@ class LyapunovFollower:
         if self.law == LAW_PAPER:
             if self._offset is None or self._offset.shape != ex.shape:
                 self._offset = np.zeros_like(ex)
-            ephi = ephi + self._offset
+            ephi = wrap_angle(ephi + self._offset)  # e_phi = phi_i^d - phi_i, wrapped as in formation_error
         uc, vc, rc, dphiref = follower_law(self.law, ex, ey, ephi, l1, l2, r, g1, g2, g3, a)
         if self.law == LAW_PAPER:
             self._offset = self._offset + (dphiref - r) * self.config.control_dt
