@@ -41,7 +41,7 @@ from ._jit import kernel
 from .dynamics import jit_wrap_angle
 from .formation import formation_error, slot
 from .params import get_limits
-from .references import RadialPath, radial_derivatives, reference_table
+from .references import RadialPath
 from .scenarios import SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance
 
@@ -107,7 +107,7 @@ class EnvConfig:
 
     scenario: object = "F1"
     control_dt: float = 0.02  # largest period at which the baseline stays accurate (README)
-    substeps: int = 10  # RK4 step 2 ms
+    substeps: int = 4  # RK4 step 5 ms (README: accuracy against finer steps)
     action_mode: str = "velocity"
     action_scale: tuple | None = None
     limits: str | None = None
@@ -233,19 +233,25 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
 
 
 @kernel
-def observe(y, t, slots, a, obs, pos_err, min_sep):
-    """Observation table of the module docstring for B x N followers; also |e_xy| and separations."""
+def observe(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite):
+    """Observation table of the module docstring for B x N followers, clipped to [lo, hi].
+
+    Also |e_xy| per follower and the minimum separation of any two vehicles per env;
+    finite[b] is False when env b's state produced a non-finite value (obs[b] is then left as
+    it was, so an observation never holds NaN).
+    """
     nb, n = slots.shape[0], slots.shape[1]
+    row = np.empty(obs.shape[2])
     for b in range(nb):
         x, yl, phi, u, v, r = y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5]
         sep = 1e9
+        ok = True
         for j in range(n):
             o = 6 + 6 * j
             xi, yi, phii = y[b, o], y[b, o + 1], y[b, o + 2]
             phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], t[b], phi, r)
             ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phi, slots[b, j, 0], phi_d, a)
             psi = jit_wrap_angle(phi - phii)
-            row = obs[b, j]
             row[0] = ex
             row[1] = ey
             row[2] = ephi
@@ -261,12 +267,32 @@ def observe(y, t, slots, a, obs, pos_err, min_sep):
             row[12] = np.sin(phi_d)
             row[13] = np.cos(phi_d)
             row[14] = dphi_d
-            pos_err[b, j] = np.sqrt(ex * ex + ey * ey)
+            for k in range(row.shape[0]):
+                if not np.isfinite(row[k]):
+                    ok = False
+            if ok:
+                for k in range(row.shape[0]):
+                    obs[b, j, k] = min(max(row[k], lo[k]), hi[k])
+                pos_err[b, j] = np.sqrt(ex * ex + ey * ey)
             sep = min(sep, np.sqrt((xi - x) ** 2 + (yi - yl) ** 2))
             for k in range(j + 1, n):
                 q = 6 + 6 * k
                 sep = min(sep, np.sqrt((xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2))
-        min_sep[b] = sep
+        finite[b] = ok
+        min_sep[b] = sep if sep == sep else 0.0
+
+
+@kernel
+def score(obs, act, c_phi, c_u, gains, r_pos, r_phi, r_act, u2):
+    """Reward terms per follower: -(e_x^2 + e_y^2), -c_phi e_phi^2, -c_u |a|^2; and U2 (Eq. 30)."""
+    w = gains[9] * gains[8] / (2.0 * gains[7])
+    for b in range(obs.shape[0]):
+        for j in range(obs.shape[1]):
+            ex, ey, ephi = float(obs[b, j, 0]), float(obs[b, j, 1]), float(obs[b, j, 2])
+            r_pos[b, j] = -(ex * ex + ey * ey)
+            r_phi[b, j] = -c_phi * ephi * ephi
+            r_act[b, j] = -c_u * (act[b, j, 0] ** 2 + act[b, j, 1] ** 2 + act[b, j, 2] ** 2)
+            u2[b, j] = 0.5 * (ex * ex + ey * ey) + w * ephi * ephi
 
 
 class FormationBatch:
@@ -312,6 +338,7 @@ class FormationBatch:
         self._ok = np.ones(B, dtype=bool)
         self._paths: list = [None] * B
         self._started = False
+        self._stub_table = np.zeros((1, 1, 7))
         self.step_limit = None  # optional cap on steps per episode (Gymnasium's max_episode_steps)
 
     # ------------------------------------------------------------------ set-up
@@ -380,8 +407,8 @@ class FormationBatch:
         g = s0.gains
         self._gains = np.array([*g.k, *g.K, *g.gamma, g.a], dtype=float)
         self._c_nom = s0.vehicle.coefficients()
-        observe(self.y, self.t, self.slots, g.a, self.obs, self.pos_err, self.min_sep)
-        np.clip(self.obs, OBS_LOW, OBS_HIGH, out=self.obs)
+        observe(self.y, self.t, self.slots, g.a, self.obs, self.pos_err, self.min_sep, OBS_LOW, OBS_HIGH,
+                np.empty(self.num_envs, dtype=bool))  # fmt: skip
 
     def _grow_windows(self, n_p, n_d):
         B = self.num_envs
@@ -393,12 +420,12 @@ class FormationBatch:
             self.dwin = np.concatenate([self.dwin, np.zeros((B, n_d - self.dwin.shape[1], 5))], 1)
 
     # ------------------------------------------------------------------ stepping
-    def _reference(self):
+    def _reference_table(self):
+        """Reference every h/2 over the period, for envs whose path is not radial (else a stub)."""
+        if not np.isnan(self.path_params[:, 0]).any():
+            return self._stub_table
         k = np.arange(2 * self.config.substeps + 1) * (0.5 * self.h)
         tt = self.t[:, None] + k[None, :]
-        if not np.isnan(self.path_params).any():
-            pp = self.path_params
-            return reference_table(*radial_derivatives(tt, *(pp[:, i : i + 1] for i in range(6))))
         return np.stack([self._paths[b].reference(tt[b]) for b in range(self.num_envs)])
 
     def step(self, actions):
@@ -416,34 +443,29 @@ class FormationBatch:
             raise RuntimeError("step() on an environment whose episode has ended: reset it first")
         clipped = np.any(np.abs(a) > 1.0, axis=-1)
         a = np.clip(a, -1.0, 1.0)
-        u_in = a * self._scale
-        prev_obs = self.obs.copy()
-        advance(self.y, self.t, self._reference(), u_in, self.mode, self._gains, self._rmap, self._c_nom,
-                self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h, self.config.substeps,
-                self.aux, self._ok)  # fmt: skip
+        advance(self.y, self.t, self.path_params, self._reference_table(), a * self._scale, self.mode, self._gains,
+                self._rmap, self._c_nom, self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h,
+                self.config.substeps, self.aux, self._ok)  # fmt: skip
         self.t += self.config.control_dt
         self.steps += 1
-        numerical = ~self._ok | ~np.all(np.isfinite(self.y), axis=1)
-        observe(self.y, self.t, self.slots, self._gains[9], self.obs, self.pos_err, self.min_sep)
-        numerical |= ~np.all(np.isfinite(self.obs), axis=(1, 2))
-        self.obs[numerical] = prev_obs[numerical]  # never NaN in an observation
-        np.clip(self.obs, OBS_LOW, OBS_HIGH, out=self.obs)
+        finite = np.empty(self.num_envs, dtype=bool)
+        observe(self.y, self.t, self.slots, self._gains[9], self.obs, self.pos_err, self.min_sep, OBS_LOW, OBS_HIGH,
+                finite)  # fmt: skip
+        numerical = ~(self._ok & finite)
         c = self.config
-        ex, ey, ephi = self.obs[..., 0], self.obs[..., 1], self.obs[..., 2]
-        r_pos = -(ex.astype(float) ** 2 + ey**2)
-        r_phi = -c.c_phi * ephi.astype(float) ** 2
-        r_u = -c.c_u * np.sum(a * a, axis=-1)
+        shape = (self.num_envs, self.n)
+        r_pos, r_phi, r_u, u2 = (np.empty(shape) for _ in range(4))
+        score(self.obs, a, c.c_phi, c.c_u, self._gains, r_pos, r_phi, r_u, u2)
         reward = r_pos + r_phi + r_u
-        reward[numerical] = -(c.lost_bound**2)
+        if numerical.any():
+            reward[numerical] = -(c.lost_bound**2)
         lost = np.any(self.pos_err > c.lost_bound, axis=1) & ~numerical
         collision = (self.min_sep < c.safety_radius) & ~numerical
         terminated = lost | collision | numerical
         truncated = (self.steps >= self.max_steps) & ~terminated
         self.done |= terminated | truncated
-        gm = self._gains
         info = {
-            "reward_position": r_pos, "reward_heading": r_phi, "reward_action": r_u,
-            "U2": 0.5 * (ex**2 + ey**2) + gm[9] * gm[8] * ephi**2 / (2 * gm[7]),
+            "reward_position": r_pos, "reward_heading": r_phi, "reward_action": r_u, "U2": u2,
             "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),
             "action_clipped": clipped, "numerical_error": numerical, "formation_lost": lost,
             "collision": collision, "position_error": self.pos_err.copy(), "min_separation": self.min_sep.copy(),

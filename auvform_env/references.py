@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._jit import jitable
+
 # Columns of a reference table, shape (..., 7).
 REF_FIELDS = ("x_d", "y_d", "phi_d", "u_d", "r_d", "u_d_dot", "r_d_dot")
 
@@ -70,6 +72,41 @@ def radial_derivatives(t, R0, A, Omega, c, omega, b):
     )
 
 
+@jitable
+def radial_reference(t, R0, A, Omega, c, omega, b):
+    """Section 4.1 reference of the radial path, in closed form (real arithmetic, broadcasts).
+
+    With p = R e^(i theta), theta = omega t + b, the path velocity, acceleration and jerk in the
+    frame rotating with theta (Rk the k-th derivative of R) are q1 = R1 + i R omega,
+    q2 = (R2 - R omega^2) + 2 i R1 omega, q3 = (R3 - 3 R1 omega^2) + i (3 R2 omega - R omega^3); the
+    formulas of the module
+    docstring are rotation invariant, so u_d = |q1|, r_d = Im(conj(q1) q2)/u_d^2, etc., and
+    phi_d = theta + arg(q1). Returns (x_d, y_d, phi_d, u_d, r_d, u_d', r_d').
+    """
+    ph = Omega * t + c
+    cph = np.cos(ph)
+    sph = np.sin(ph)
+    R = R0 + A * cph
+    R1 = -A * Omega * sph
+    R2 = -A * Omega * Omega * cph
+    R3 = A * Omega * Omega * Omega * sph
+    th = omega * t + b
+    a_r = R1
+    a_i = R * omega
+    b_r = R2 - R * omega * omega
+    b_i = 2.0 * R1 * omega
+    c_i = 3.0 * R2 * omega - R * omega * omega * omega
+    c_r = R3 - 3.0 * R1 * omega * omega
+    u2 = a_r * a_r + a_i * a_i
+    u_d = np.sqrt(u2)
+    r_d = (a_r * b_i - a_i * b_r) / u2
+    du_d = (a_r * b_r + a_i * b_i) / u_d
+    dr_d = (a_r * c_i - a_i * c_r) / u2 - 2.0 * r_d * du_d / u_d
+    phi = th + np.arctan2(a_i, a_r)
+    phi_d = np.pi - np.mod(np.pi - phi, 2.0 * np.pi)
+    return R * np.cos(th), R * np.sin(th), phi_d, u_d, r_d, du_d, dr_d
+
+
 @dataclass(frozen=True)
 class RadialPath(Path):
     """p(t) = R(t) exp(i theta(t)), R = R0 + A cos(Omega t + c), theta = omega t + b.
@@ -104,6 +141,9 @@ class RadialPath(Path):
 
     def derivatives(self, t):
         return radial_derivatives(t, *self.params)
+
+    def reference(self, t) -> np.ndarray:
+        return np.stack(np.broadcast_arrays(*radial_reference(np.asarray(t, dtype=float), *self.params)), axis=-1)
 
 
 @dataclass(frozen=True)

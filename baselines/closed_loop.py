@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from auvform_env._jit import kernel
+from auvform_env._jit import jitable, kernel
 from auvform_env.formation import (
     formation_error,
     formation_error_rate,
@@ -24,40 +24,30 @@ from auvform_env.formation import (
     leader_feedforward_rate,
     slot,
 )
-from auvform_env.world import (
-    N_AUX,
-    command_force,
-    disturbance_force,
-    leader_rhs,
-    plant_coefficients,
-    vehicle_rhs,
-)
+from auvform_env.world import N_AUX, command_force, disturbance_force, leader_rhs, plant_coefficients, vehicle_rates
 
 from .lyapunov import follower_law, follower_law_rate
 
-# gains vector layout
-G_K1, G_K2, G_K3, G_KD1, G_KD2, G_KD3, G_G1, G_G2, G_G3, G_A = range(10)
 
-
-@kernel
-def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, fmax, vmax):
+@jitable
+def env_rhs(t, y, dy, aux, ref, slots, b, law, rmap, gains, c_nom, c_pl, fd, cur, fmax, vmax):
     """d/dt of one environment's flat state; fills ``aux`` with commands, forces, errors.
 
-    ref: (x_d, y_d, phi_d, u_d, r_d, u_d', r_d') at t. slots (N, 4): rho_d, phibar, kappa,
-    omega_s. c_nom / c_pl: controller / plant Eq. 2 coefficients. fd: disturbance force (3,)
-    added to every vehicle's input. cur: steady current (2,), earth frame.
+    ref: (x_d, y_d, phi_d, u_d, r_d, u_d', r_d') at t. slots[b] (N, 4): rho_d, phibar, kappa,
+    omega_s. c_nom / c_pl: controller / plant Eq. 2 coefficients (9-tuples). fd: disturbance
+    force (3-tuple) added to every vehicle's input. cur: steady current (2-tuple), earth frame.
     """
     g1, g2, g3, a = gains[6], gains[7], gains[8], gains[9]
     leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
     x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
     du, dv, dr = dy[3], dy[4], dy[5]  # the leader's actual acceleration feeds V_c' (Eq. 16)
-    for j in range(slots.shape[0]):
+    for j in range(slots.shape[1]):
         o = 6 + 7 * j
         xi, yi, phii, ui, vi, ri, phiref = y[o], y[o + 1], y[o + 2], y[o + 3], y[o + 4], y[o + 5], y[o + 6]
-        rho_d = slots[j, 0]
-        phi_d, dphi_d = slot(slots[j, 1], slots[j, 2], slots[j, 3], t, phi, r)
+        rho_d = slots[b, j, 0]
+        phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], t, phi, r)
         om = r + dphi_d
-        dom = dr - slots[j, 2] * dr
+        dom = dr - slots[b, j, 2] * dr
         ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phiref, rho_d, phi_d, a)
         psi = phi - phii
         beta = phi_d + psi
@@ -66,9 +56,13 @@ def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, f
         dex, dey, dephi = formation_error_rate(ex, ey, l1, l2, ui, vi, ri, dphiref, a)
         dl1, dl2 = leader_feedforward_rate(psi, beta, u, v, om, du, dv, dom, r - ri, om - ri, rho_d)
         ducf, dvcf, drcf = follower_law_rate(law, ex, ey, ephi, dex, dey, dephi, l1, l2, dl1, dl2, r, dr, g1, g2, g3, a)
-        command_force(ui, vi, ri, ucf, vcf, rcf, ducf, dvcf, drcf, gains, c_nom, fmax, vmax, aux[j + 1])
-        vehicle_rhs(y, o, aux[j + 1, 3], aux[j + 1, 4], aux[j + 1, 5], fd, c_pl, cur, dy)
+        ucf, vcf, rcf, fu, fv, tr = command_force(ui, vi, ri, ucf, vcf, rcf, ducf, dvcf, drcf, gains, c_nom, fmax, vmax)
+        dy[o], dy[o + 1], dy[o + 2], dy[o + 3], dy[o + 4], dy[o + 5] = vehicle_rates(
+            phii, ui, vi, ri, fu, fv, tr, fd, c_pl, cur
+        )
         dy[o + 6] = dphiref
+        aux[j + 1, 0], aux[j + 1, 1], aux[j + 1, 2] = ucf, vcf, rcf
+        aux[j + 1, 3], aux[j + 1, 4], aux[j + 1, 5] = fu, fv, tr
         aux[j + 1, 6] = ex
         aux[j + 1, 7] = ey
         aux[j + 1, 8] = ephi
@@ -76,28 +70,8 @@ def env_rhs(t, y, dy, aux, ref, slots, law, rmap, gains, c_nom, c_pl, fd, cur, f
 
 
 @kernel
-def integrate(
-    y0,
-    ref,
-    path_idx,
-    slots,
-    law,
-    rmap,
-    gains,
-    c_nom,
-    pwin,
-    dwin,
-    cur,
-    fmax,
-    vmax,
-    t0,
-    h,
-    n_steps,
-    rec_every,
-    Y,
-    AUX,
-    div_t,
-):
+def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a,
+              t0, h, n_steps, rec_every, Y, AUX, div_t):  # fmt: skip
     """Fixed-step RK4 of :func:`env_rhs` for B environments (compiled loop, no Python per step).
 
     y0 (B, S); ref (P, 2 n_steps + 1, 7) sampled every h/2 from t0; path_idx (B,) row of ref;
@@ -107,45 +81,56 @@ def integrate(
     """
     nb, ns = y0.shape
     n = slots.shape[1]
+    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
+             gains_a[8], gains_a[9])  # fmt: skip
+    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
+    fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
+    vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
     k1 = np.empty(ns)
     k2 = np.empty(ns)
     k3 = np.empty(ns)
     k4 = np.empty(ns)
     yt = np.empty(ns)
-    aux = np.empty((n + 1, 10))
-    c_pl = np.empty(9)
-    fd = np.empty(3)
+    y = np.empty(ns)
+    aux = np.empty((n + 1, N_AUX))
     for b in range(nb):
-        y = y0[b].copy()
+        for i in range(ns):
+            y[i] = y0[b, i]
         div_t[b] = np.nan
         p = path_idx[b]
+        cur = (cur_a[b, 0], cur_a[b, 1])
         rec = 0
         for k in range(n_steps + 1):
             t = t0 + k * h
-            plant_coefficients(t, c_nom, pwin[b], c_pl)
-            disturbance_force(t, dwin[b], fd)
-            env_rhs(t, y, k1, aux, ref[p, 2 * k], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            r0 = ref[p, 2 * k]
+            ref0 = (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6])
+            env_rhs(t, y, k1, aux, ref0, slots, b, law, rmap, gains, c_nom, plant_coefficients(t, c_nom, pwin, b),
+                    disturbance_force(t, dwin, b), cur, fmax, vmax)  # fmt: skip
             if k % rec_every == 0:
-                Y[b, rec] = y
+                for i in range(ns):
+                    Y[b, rec, i] = y[i]
                 AUX[b, rec] = aux
                 rec += 1
             if k == n_steps:
                 break
             th = t + 0.5 * h
-            plant_coefficients(th, c_nom, pwin[b], c_pl)
-            disturbance_force(th, dwin[b], fd)
+            t1 = t + h
+            rh = ref[p, 2 * k + 1]
+            refh = (rh[0], rh[1], rh[2], rh[3], rh[4], rh[5], rh[6])
+            r1 = ref[p, 2 * k + 2]
+            ref1 = (r1[0], r1[1], r1[2], r1[3], r1[4], r1[5], r1[6])
+            ch = plant_coefficients(th, c_nom, pwin, b)
+            fdh = disturbance_force(th, dwin, b)
             for i in range(ns):
                 yt[i] = y[i] + 0.5 * h * k1[i]
-            env_rhs(th, yt, k2, aux, ref[p, 2 * k + 1], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            env_rhs(th, yt, k2, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
             for i in range(ns):
                 yt[i] = y[i] + 0.5 * h * k2[i]
-            env_rhs(th, yt, k3, aux, ref[p, 2 * k + 1], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
-            t1 = t + h
-            plant_coefficients(t1, c_nom, pwin[b], c_pl)
-            disturbance_force(t1, dwin[b], fd)
+            env_rhs(th, yt, k3, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
             for i in range(ns):
                 yt[i] = y[i] + h * k3[i]
-            env_rhs(t1, yt, k4, aux, ref[p, 2 * k + 2], slots[b], law, rmap, gains, c_nom, c_pl, fd, cur[b], fmax, vmax)
+            env_rhs(t1, yt, k4, aux, ref1, slots, b, law, rmap, gains, c_nom, plant_coefficients(t1, c_nom, pwin, b),
+                    disturbance_force(t1, dwin, b), cur, fmax, vmax)  # fmt: skip
             ok = True
             for i in range(ns):
                 y[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
@@ -154,6 +139,21 @@ def integrate(
             if not ok:
                 div_t[b] = t1
                 break
+
+
+@kernel
+def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a):
+    """:func:`env_rhs` of env 0 at (t, y), compiled, for scipy's solve_ivp."""
+    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
+             gains_a[8], gains_a[9])  # fmt: skip
+    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
+    ref = (ref_a[0], ref_a[1], ref_a[2], ref_a[3], ref_a[4], ref_a[5], ref_a[6])
+    dy = np.empty_like(y)
+    aux = np.empty((slots.shape[1] + 1, N_AUX))
+    env_rhs(t, y, dy, aux, ref, slots, 0, law, rmap, gains, c_nom, plant_coefficients(t, c_nom, pwin, 0),
+            disturbance_force(t, dwin, 0), (cur_a[0, 0], cur_a[0, 1]), (fmax_a[0], fmax_a[1], fmax_a[2]),
+            (vmax_a[0], vmax_a[1], vmax_a[2]))  # fmt: skip
+    return dy
 
 
 # ----------------------------------------------------------------------------- Python API
@@ -304,33 +304,12 @@ def simulate(scenario, law="three-input", rmap="robust", limits=None, duration=N
 def closed_loop_rhs(scenario, law="three-input", rmap="robust", limits=None):
     """f(t, y) of the same closed loop for scipy's ``solve_ivp`` (accuracy reference)."""
     p = _pack([scenario], law, rmap, limits)
-    n = p["slots"].shape[1]
-    aux = np.empty((n + 1, N_AUX))
-    c_pl = np.empty(9)
-    fd = np.empty(3)
     path = scenario.path
 
     def f(t, y):
-        dy = np.empty_like(y)
-        plant_coefficients(t, p["c_nom"], p["pwin"][0], c_pl)
-        disturbance_force(t, p["dwin"][0], fd)
-        env_rhs(
-            t,
-            y,
-            dy,
-            aux,
-            path.reference(np.array(t)),
-            p["slots"][0],
-            p["law"],
-            p["rmap"],
-            p["gains"],
-            p["c_nom"],
-            c_pl,
-            fd,
-            p["cur"][0],
-            p["fmax"],
-            p["vmax"],
-        )
-        return dy
+        return _env_rhs_compiled(
+            float(t), np.ascontiguousarray(y, dtype=float), path.reference(np.array(float(t))), p["slots"], p["law"],
+            p["rmap"], p["gains"], p["c_nom"], p["pwin"], p["dwin"], p["cur"], p["fmax"], p["vmax"],
+        )  # fmt: skip
 
     return f, p["y0"][0].copy()

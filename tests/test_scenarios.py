@@ -113,20 +113,16 @@ def test_disturbance_and_uncertainty_windows():
 
 
 def test_window_kernels_are_active_on_half_open_intervals():
-    dwin = np.array([Disturbance(20.0, 25.0, (1.0, 2.0, 3.0)).row(), Disturbance(24.0, 30.0, (10.0, 0.0, 0.0)).row()])
-    out = np.empty(3)
+    dwin = np.array([[Disturbance(20.0, 25.0, (1.0, 2.0, 3.0)).row(), Disturbance(24.0, 30.0, (10.0, 0.0, 0.0)).row()]])
     for t, expected in ((19.999, 0), (20.0, 1), (24.5, 2), (25.0, 3), (30.0, 0)):
-        disturbance_force(t, dwin, out)
+        out = disturbance_force(t, dwin, 0)
         want = {0: [0, 0, 0], 1: [1, 2, 3], 2: [11, 2, 3], 3: [10, 0, 0]}[expected]
         np.testing.assert_array_equal(out, want)
-    c = np.arange(1.0, 10.0)
-    pwin = np.array([ParamChange(15.0, 30.0, (("m11", 16.0), ("N_rr", 0.5))).row()])
-    plant_coefficients(14.99, c, pwin, out9 := np.empty(9))
-    np.testing.assert_array_equal(out9, c)
-    plant_coefficients(15.0, c, pwin, out9)
-    np.testing.assert_array_equal(out9, c * [16, 1, 1, 1, 1, 1, 1, 1, 0.5])
-    plant_coefficients(30.0, c, pwin, out9)
-    np.testing.assert_array_equal(out9, c)
+    c = tuple(np.arange(1.0, 10.0))
+    pwin = np.array([[ParamChange(15.0, 30.0, (("m11", 16.0), ("N_rr", 0.5))).row()]])
+    np.testing.assert_array_equal(plant_coefficients(14.99, c, pwin, 0), c)
+    np.testing.assert_array_equal(plant_coefficients(15.0, c, pwin, 0), np.array(c) * [16, 1, 1, 1, 1, 1, 1, 1, 0.5])
+    np.testing.assert_array_equal(plant_coefficients(30.0, c, pwin, 0), c)
     assert ParamChange(0, 1, (("Y_v", 2.0),)).row()[2:] == [2.0 if n == "Y_v" else 1.0 for n in COEFF_NAMES]
 
 
