@@ -78,10 +78,9 @@ def radial_reference(t, R0, A, Omega, c, omega, b):
 
     With p = R e^(i theta), theta = omega t + b, the path velocity, acceleration and jerk in the
     frame rotating with theta (Rk the k-th derivative of R) are q1 = R1 + i R omega,
-    q2 = (R2 - R omega^2) + 2 i R1 omega, q3 = (R3 - 3 R1 omega^2) + i (3 R2 omega - R omega^3); the
-    formulas of the module
-    docstring are rotation invariant, so u_d = |q1|, r_d = Im(conj(q1) q2)/u_d^2, etc., and
-    phi_d = theta + arg(q1). Returns (x_d, y_d, phi_d, u_d, r_d, u_d', r_d').
+    q2 = (R2 - R omega^2) + 2 i R1 omega, q3 = (R3 - 3 R1 omega^2) + i (3 R2 omega - R omega^3). The
+    formulas of the module docstring are rotation invariant, so u_d = |q1|,
+    r_d = Im(conj(q1) q2)/u_d^2, etc., and phi_d = theta + arg(q1). Returns (x_d, y_d, phi_d, u_d, r_d, u_d', r_d').
     """
     ph = Omega * t + c
     cph = np.cos(ph)

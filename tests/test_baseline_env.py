@@ -123,25 +123,20 @@ def test_zoh_steady_error_is_sub_millimetre_on_the_corner_paths():
 
 
 # ---------------------------------------------------------------------------- the paper's law (Eqs. 27-28)
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "Eqs. 27-28 (unicycle law, g2/a = 140 1/s through the heading) do not converge through the env's "
-        "velocity interface: the held command is tracked by Eq. 16 with V_c' = 0, i.e. with a 1/K = 0.1 s lag, "
-        "and the action scale caps r_i at 1.5 rad/s while the internal heading reference keeps integrating. "
-        "F1 errors keep oscillating between ~0.01 and 0.4 m (no collision, no loss); the continuous-time "
-        "reference with realistic limits does not converge either (0.37 / 0.07 m at 30 s). Not a sampling "
-        "problem alone: control_dt = 0.002 s with an unbounded action scale oscillates too (1.2 m); "
-        "see test_paper_law_converges_with_a_fast_inner_loop."
-    ),
-)
-def test_paper_law_converges_through_env_F1():
+def test_paper_law_through_env_F1_is_bounded_but_does_not_settle():
+    """Documented limitation (README): Eqs. 27-28 (g2/a = 140 1/s through the heading) do not settle
+    through the env's velocity interface, whose held command is tracked by Eq. 16 with V_c' = 0
+    (a 1/K = 0.1 s lag) and whose action scale caps r_i at 1.5 rad/s. The errors stay bounded
+    (no loss, no collision) but keep oscillating. If this starts to settle, update the README.
+    """
     t, e = run_env("F1", None, law="paper", duration=20.0)
-    assert e[t > 15.0].max() < TOL_SETTLED
+    assert np.all(np.isfinite(e))
+    assert e[t > 5.0].max() < 1.0
+    assert e[t > 15.0].max() > TOL_SETTLED
 
 
 def test_paper_law_converges_with_a_fast_inner_loop():
-    """Diagnosis of the xfail above: the brain's paper law is right, the velocity interface's lag is not.
+    """Diagnosis of the limitation above: the brain's paper law is right, the velocity interface's lag is not.
 
     With the inner loop sped up (K = 200 1/s), commands unbounded and a 2 ms period, the same
     LyapunovFollower('paper') settles F1 in ~0.13 s, as the continuous-time reference does (~0.3 s).
