@@ -184,19 +184,38 @@ class EnvConfig:
         return np.asarray(lim.speed_max if self.action_mode == "velocity" else lim.force_max, dtype=float)
 
 
+def _ring_slots(rng, n, r0, gap):
+    """n slots on concentric rings from radius r0, neighbours at least ``gap`` apart (random rotation).
+
+    The fallback when rejection sampling finds no layout inside rho_range (many followers).
+    """
+    rho, bear = [], []
+    r = r0
+    while len(rho) < n:
+        m = max(1, int(math.pi / math.asin(min(1.0, gap / (2.0 * r)))))
+        k = min(m, n - len(rho))
+        rot = rng.uniform(-math.pi, math.pi)
+        rho += [r] * k
+        bear += list(rot + 2.0 * math.pi * np.arange(k) / m)
+        r += gap
+    return np.array(rho), np.array(bear)
+
+
 def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
     """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass)."""
     from .references import get_path
 
     path = get_path(spec.paths[rng.integers(len(spec.paths))])
     n = spec.n_followers
-    for _ in range(200):
+    for _ in range(30):
         rho = rng.uniform(*spec.rho_range, size=n)
         bear = rng.uniform(-math.pi, math.pi, size=n)
         pts = np.stack([rho * np.cos(bear), rho * np.sin(bear)], -1)
         gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
         if gaps.min() >= spec.min_slot_gap and rho.min() >= spec.min_slot_gap:
             break
+    else:
+        rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], spec.min_slot_gap), spec.min_slot_gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
     slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
     x0, y0, p0 = (float(v) for v in path.reference(np.array(0.0))[:3])
