@@ -1,0 +1,184 @@
+"""Learned followers: training, interruption/resume, export/load, evaluation and report (fast)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+from agents import evaluate as ev  # noqa: E402
+from agents.policy import NumpyPolicy, export_policy  # noqa: E402
+from agents.train import TrainConfig, build_env, residual_action, rollout_batch, train  # noqa: E402
+from auvform_env.batch import OBS_LAYOUT_VERSION, EnvConfig  # noqa: E402
+from baselines.brains import LyapunovFollower  # noqa: E402
+
+torch.set_num_threads(1)
+
+TINY = dict(scenario="F1", single=True, duration=2.0, num_scenarios=2, n_steps=32, batch_size=64, n_epochs=2,
+            eval_every=0, eval_f1=False, checkpoint_every=0, eval_seeds=(7,))  # fmt: skip
+
+
+def _load(run):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    cfg = TrainConfig.from_json(json.load(open(os.path.join(run, "config.json"))))
+    model = PPO.load(os.path.join(run, "model.zip"), device="cpu")
+    vn = VecNormalize.load(os.path.join(run, "vecnormalize.pkl"), build_env(cfg))
+    return cfg, model, vn
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("tiny") / "run")
+    train(TrainConfig(total_timesteps=200, out_dir=out, **TINY))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_residual(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("tinyres") / "run")
+    train(TrainConfig(total_timesteps=200, out_dir=out, residual=True, residual_scale=0.3, **TINY))
+    return out
+
+
+def test_short_ppo_beats_random(tmp_path):
+    """A ~15 s PPO run on one F1 follower over 4 s episodes clearly beats random actions."""
+    cfg = TrainConfig(scenario="F1", single=True, duration=4.0, num_scenarios=16, total_timesteps=40_000,
+                      n_steps=40, batch_size=640, n_epochs=10, gamma=0.95, action_repeat=5, reward_scale=0.01,
+                      log_std_init=-0.5, eval_every=0, eval_f1=False, checkpoint_every=0,
+                      out_dir=str(tmp_path / "ppo"), eval_seeds=(3,))  # fmt: skip
+    run = train(cfg)
+    pol = NumpyPolicy.load(os.path.join(run, "policy.npz"))
+    ec = cfg.env_config()
+    rng = np.random.default_rng(0)
+    r_pol, _ = rollout_batch(pol.act, ec, 8, 123)
+    r_rand, _ = rollout_batch(lambda o: rng.uniform(-1, 1, (len(o), 3)), ec, 8, 123)
+    print("returns: trained", r_pol.mean(), "random", r_rand.mean())
+    assert r_pol.mean() > r_rand.mean() + 0.25 * abs(r_rand.mean()), (r_pol.mean(), r_rand.mean())
+
+
+def test_interrupt_and_resume_reach_same_step_count(tmp_path):
+    full = train(TrainConfig(total_timesteps=500, out_dir=str(tmp_path / "full"), **TINY), export=False)
+    n_full = json.load(open(os.path.join(full, "result.json")))["num_timesteps"]
+
+    out = str(tmp_path / "cut")
+    calls = []
+
+    def hook(trainer):  # at the second rollout start: a real SIGINT, caught by train's handler
+        calls.append(trainer.model.num_timesteps)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    train(TrainConfig(total_timesteps=500, out_dir=out, **TINY), step_hook=hook, export=False)
+    state = json.load(open(os.path.join(out, "checkpoint", "state.json")))
+    assert not os.path.exists(os.path.join(out, "result.json"))
+    assert 0 < state["num_timesteps"] < n_full
+    assert os.path.exists(os.path.join(out, "checkpoint", "vecnormalize.pkl"))
+    train(TrainConfig(total_timesteps=500, out_dir=out, **TINY), resume=True, export=False)
+    n_cut = json.load(open(os.path.join(out, "result.json")))["num_timesteps"]
+    assert n_cut == n_full
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_numpy_policy_matches_sb3(tiny_run):
+    cfg, model, vn = _load(tiny_run)
+    pol = NumpyPolicy.load(os.path.join(tiny_run, "policy.npz"))
+    rng = np.random.default_rng(1)
+    obs = vn.venv.reset() + rng.normal(0, 2, (len(vn.venv.reset()), 15)).astype(np.float32)
+    obs = np.concatenate([obs, rng.normal(0, 3, (64, 15)).astype(np.float32)])
+    expected, _ = model.predict(vn.normalize_obs(obs), deterministic=True)
+    np.testing.assert_allclose(pol.act(obs), expected, atol=1e-5)
+    np.testing.assert_allclose(pol.policy_action(vn.normalize_obs(obs)), expected, atol=1e-5)
+    with np.load(os.path.join(tiny_run, "policy.npz"), allow_pickle=False) as z:
+        meta = json.loads(z["meta"].tobytes().decode())
+    assert meta["obs_layout_version"] == OBS_LAYOUT_VERSION and meta["action_mode"] == "velocity"
+    assert meta["train_config"]["total_timesteps"] == 200
+
+
+def test_residual_policy_adds_to_lyapunov(tiny_residual):
+    cfg, model, vn = _load(tiny_residual)
+    pol = NumpyPolicy.load(os.path.join(tiny_residual, "policy.npz"))
+    assert pol.residual and pol.residual_scale == pytest.approx(0.3)
+    obs = vn.venv.reset()
+    pa, _ = model.predict(vn.normalize_obs(obs), deterministic=True)
+    base = LyapunovFollower("three-input", config=EnvConfig()).act(obs)
+    np.testing.assert_allclose(pol.act(obs), residual_action(base, pa, 0.3), atol=1e-5)
+    assert np.all(np.abs(pol.act(obs) - base) <= 0.3 + 1e-6)
+
+
+def test_mismatched_layout_refused(tiny_run, tmp_path):
+    path = os.path.join(tiny_run, "policy.npz")
+    with pytest.raises(ValueError, match="observation layout"):
+        NumpyPolicy.load(path, expected_layout=OBS_LAYOUT_VERSION + 1)
+    _, model, vn = _load(tiny_run)
+    other = str(tmp_path / "p.npz")
+    export_policy(model, vn, {"obs_layout_version": 99}, other)  # a meta key cannot override the layout
+    assert NumpyPolicy.load(other).meta["obs_layout_version"] == OBS_LAYOUT_VERSION
+
+
+def _controllers(run):
+    return ["lyapunov", "lyapunov-3in", f"ppo={os.path.join(run, 'policy.npz')}"]
+
+
+def test_evaluation_is_deterministic(tiny_run, tmp_path):
+    kw = dict(scenarios=["F1", "random"], seeds=[0, 1], limits="realistic", duration=1.0, init_noise=0.5)
+    a = ev.evaluate(_controllers(tiny_run), out_dir=str(tmp_path / "a"), **kw)
+    b = ev.evaluate(_controllers(tiny_run), out_dir=str(tmp_path / "b"), **kw)
+
+    def strip(rows):  # NaN-aware, wall time aside
+        return [{k: ("nan" if isinstance(v, float) and v != v else v) for k, v in r.items() if k != "wall_s"}
+                for r in rows]  # fmt: skip
+
+    assert strip(a) == strip(b)
+    f1 = [r for r in a if r["scenario"] == "F1" and r["controller"] == "lyapunov-3in"]
+    assert f1[0]["return"] != f1[1]["return"]  # init_noise: seeds give different episodes
+    assert open(tmp_path / "a" / "episodes.csv").read().count("\n") == 1 + len(a)
+
+
+def test_one_metrics_function_for_every_controller(tiny_run, monkeypatch):
+    calls = []
+    real = ev.trajectory_metrics
+
+    def spy(traj):
+        calls.append(traj.controller)
+        return real(traj)
+
+    monkeypatch.setattr(ev, "trajectory_metrics", spy)
+    rows = ev.evaluate(_controllers(tiny_run), ["F1"], [0, 1, 2], duration=0.5)
+    assert len(rows) == 9
+    assert sorted(calls) == sorted(["lyapunov", "lyapunov-3in", "ppo"] * 3)
+
+
+def test_report_from_tiny_run(tiny_run, tmp_path):
+    from agents.report import write_report
+
+    out = str(tmp_path / "eval")
+    ev.evaluate(_controllers(tiny_run), ["F1"], [0, 1, 2], duration=1.0, init_noise=0.5, out_dir=out)
+    path = write_report(out)
+    text = open(path).read()
+    assert "| controller |" in text and "| lyapunov-3in |" in text and "| ppo |" in text
+    assert "P(ppo steady RMS < lyapunov-3in)" in text
+    for name in ("F1_trajectories.png", "F1_errors.png", "F1_forces.png"):
+        assert os.path.getsize(os.path.join(out, "figures", name)) > 1000
+        assert f"figures/{name}" in text
+
+
+def test_action_repeat_holds_policy_action(tiny_run):
+    pol = NumpyPolicy.load(os.path.join(tiny_run, "policy.npz"))
+    pol.action_repeat = 3
+    rng = np.random.default_rng(2)
+    obs = [rng.normal(0, 2, (4, 15)).astype(np.float32) for _ in range(6)]
+    pol.reset()
+    acts = [pol.act(o) for o in obs]
+    np.testing.assert_array_equal(acts[0], acts[2])
+    np.testing.assert_array_equal(acts[3], acts[5])
+    np.testing.assert_allclose(acts[3], pol.policy_action(pol.normalize(obs[3])), atol=1e-6)
+    pol.reset()
+    np.testing.assert_array_equal(pol.act(obs[1]), pol.policy_action(pol.normalize(obs[1])).astype(np.float32))
