@@ -43,7 +43,7 @@ from .formation import formation_error, slot
 from .params import get_limits
 from .references import RadialPath
 from .scenarios import SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
-from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance
+from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, gains_vector
 
 OBS_LAYOUT_VERSION = 1
 OBS_NAMES = (
@@ -103,6 +103,8 @@ class EnvConfig:
     safety_radius: collision when two vehicles' reference points come closer (m).
     duration: episode length (s); None keeps the scenario's.
     random: the RandomSpec of the random family. rmap: the leader's Eq. 10 map.
+    leader_recovery: stop-and-turn heading recovery of the leader when |e3| nears pi/2 (on by
+        default: without it a leader pushed past pi/2 tracks the path backwards).
     """
 
     scenario: object = "F1"
@@ -119,6 +121,7 @@ class EnvConfig:
     random: RandomSpec = field(default_factory=RandomSpec)
     rmap: str = "robust"
     single: bool = False  # one follower's view: one slot per episode, the other followers absent
+    leader_recovery: bool = True  # the leader's heading recovery (control.leader_recovery_law)
 
     def __post_init__(self):
         if isinstance(self.scenario, str) and self.scenario != "random" and self.scenario not in SCENARIOS:
@@ -149,6 +152,8 @@ class EnvConfig:
             isinstance(self.duration, (int, float)) and math.isfinite(self.duration) and self.duration > 0
         ):
             raise ValueError(f"duration must be > 0 (s), got {self.duration!r}")
+        if not isinstance(self.leader_recovery, bool):
+            raise ValueError(f"leader_recovery must be True or False, got {self.leader_recovery!r}")
         if not isinstance(self.single, bool):
             raise ValueError(f"single must be True or False, got {self.single!r}")
         if not isinstance(self.random, RandomSpec):
@@ -424,7 +429,7 @@ class FormationBatch:
         self._fmax, self._vmax = (x.astype(float) for x in (get_limits(s0.limits).force_array(),
                                                              get_limits(s0.limits).speed_array()))  # fmt: skip
         g = s0.gains
-        self._gains = np.array([*g.k, *g.K, *g.gamma, g.a], dtype=float)
+        self._gains = gains_vector(g, self.config.leader_recovery)
         self._c_nom = s0.vehicle.coefficients()
         observe(self.y, self.t, self.slots, g.a, self.obs, self.pos_err, self.min_sep, OBS_LOW, OBS_HIGH,
                 np.empty(self.num_envs, dtype=bool))  # fmt: skip

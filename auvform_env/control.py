@@ -88,6 +88,20 @@ def leader_kinematic_law(e1, e2, e3, de1, de2, de3, u_d, r_d, du_d, dr_d, k1, k2
     return uc, vc, rc, duc, dvc, drc
 
 
+@jitable
+def leader_recovery_law(e3, de3, r_d, dr_d, k):
+    """Heading recovery of the world's leader (not in the paper): stop and turn towards phi_d.
+
+    Eqs. 9-10 divide by cos e3, and z3 = tan e3 identifies e3 with e3 + pi; a leader pushed past
+    |e3| = pi/2 (Section 6's disturbance case under the realistic limits, whose 2.5 kN m yaw
+    disturbance exceeds the 0.5 kN m yaw limit) settles on tracking the path *backwards*
+    (e3 = pi, u = -u_d, U1 = 0). The world therefore switches, while cos e3 is below a threshold,
+    to u_c = v_c = 0, r_c = r_d - k e3 (and its exact rate), which brings e3 back inside the
+    domain of Eq. 10. Returns the command and its derivative as leader_kinematic_law does.
+    """
+    return 0.0, 0.0, r_d - k * e3, 0.0, 0.0, dr_d - k * de3
+
+
 def leader_lyapunov(e1, e2, e3, k):
     """Eq. 11: U1 = (k1 z1^2 + k2 z2^2 + k3 z3^2)/2 with z3 = tan e3."""
     return 0.5 * (k[0] * e1**2 + k[1] * e2**2 + k[2] * np.tan(e3) ** 2)

@@ -16,12 +16,28 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import jitable, kernel
-from .control import leader_kinematic_law, saturate, tracking_error, tracking_error_rate, velocity_loop
+from .control import (
+    leader_kinematic_law,
+    leader_recovery_law,
+    saturate,
+    tracking_error,
+    tracking_error_rate,
+    velocity_loop,
+)
 from .dynamics import body_accel, kinematics
 from .references import radial_reference
 
 N_AUX = 10  # per vehicle: V_c (3), F (3), error (3), Lyapunov value (1)
 MODE_VELOCITY, MODE_FORCE = 0, 1
+# gains vector: k1, k2, k3 (Eq. 9), K1, K2, K3 (Eq. 16), gamma1-3 (Eq. 27), a, and the leader's
+# heading-recovery threshold on cos e3 (0 = off, the paper's law everywhere).
+RECOVERY_COS = 0.2  # engage below cos e3 = 0.2 (|e3| > 1.37 rad); Section 6 runs peak at 1.25 rad
+RECOVERY_GAIN = 1.0  # 1/s
+
+
+def gains_vector(g, leader_recovery: bool) -> np.ndarray:
+    """The kernels' gains vector from a :class:`~auvform_env.params.Gains`."""
+    return np.array([*g.k, *g.K, *g.gamma, g.a, RECOVERY_COS if leader_recovery else 0.0], dtype=float)
 
 
 @jitable
@@ -97,9 +113,12 @@ def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
     x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
     e1, e2, e3 = tracking_error(x, yl, phi, ref[0], ref[1], ref[2])
     de1, de2, de3 = tracking_error_rate(e1, e2, e3, u, v, r, ref[3], ref[4])
-    uc, vc, rc, duc, dvc, drc = leader_kinematic_law(
-        e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], gains[0], gains[1], gains[2], rmap
-    )
+    if gains[10] > 0.0 and np.cos(e3) < gains[10]:
+        uc, vc, rc, duc, dvc, drc = leader_recovery_law(e3, de3, ref[4], ref[6], RECOVERY_GAIN)
+    else:
+        uc, vc, rc, duc, dvc, drc = leader_kinematic_law(
+            e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], gains[0], gains[1], gains[2], rmap
+        )
     uc, vc, rc, fu, fv, tr = command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c_nom, fmax, vmax)
     dy[0], dy[1], dy[2], dy[3], dy[4], dy[5] = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
     aux[0, 0], aux[0, 1], aux[0, 2], aux[0, 3], aux[0, 4], aux[0, 5] = uc, vc, rc, fu, fv, tr
@@ -162,7 +181,7 @@ def advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin, 
     nb, ns = y.shape
     n = u_in.shape[1]
     gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9])  # fmt: skip
+             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
     c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
     fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
     vmax = (vmax_a[0], vmax_a[1], vmax_a[2])

@@ -24,7 +24,15 @@ from auvform_env.formation import (
     leader_feedforward_rate,
     slot,
 )
-from auvform_env.world import N_AUX, command_force, disturbance_force, leader_rhs, plant_coefficients, vehicle_rates
+from auvform_env.world import (
+    N_AUX,
+    command_force,
+    disturbance_force,
+    gains_vector,
+    leader_rhs,
+    plant_coefficients,
+    vehicle_rates,
+)
 
 from .lyapunov import follower_law, follower_law_rate
 
@@ -82,7 +90,7 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
     nb, ns = y0.shape
     n = slots.shape[1]
     gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9])  # fmt: skip
+             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
     c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
     fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
     vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
@@ -145,7 +153,7 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
 def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a):
     """:func:`env_rhs` of env 0 at (t, y), compiled, for scipy's solve_ivp."""
     gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9])  # fmt: skip
+             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
     c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
     ref = (ref_a[0], ref_a[1], ref_a[2], ref_a[3], ref_a[4], ref_a[5], ref_a[6])
     dy = np.empty_like(y)
@@ -161,7 +169,7 @@ def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, c
 DEFAULT_H = 1e-3  # s; RK4 at 1e-2 s blows up in the start-from-rest transient (ERRATA)
 
 
-def _pack(scenarios, law: str, rmap: str, limits: str | None):
+def _pack(scenarios, law: str, rmap: str, limits: str | None, leader_recovery: bool = False):
     from auvform_env.control import RMAPS
     from auvform_env.params import get_limits
 
@@ -191,7 +199,7 @@ def _pack(scenarios, law: str, rmap: str, limits: str | None):
         for w, d in enumerate(s.disturbances):
             dwin[b, w] = d.row()
     cur = np.array([s.current for s in scenarios], dtype=float)
-    gains = np.array([*g.k, *g.K, *g.gamma, g.a], dtype=float)
+    gains = gains_vector(g, leader_recovery)
     return dict(
         y0=y0,
         slots=slots,
@@ -208,12 +216,21 @@ def _pack(scenarios, law: str, rmap: str, limits: str | None):
 
 
 def simulate_batch(
-    scenarios, law="three-input", rmap="robust", limits=None, duration=None, h=DEFAULT_H, record_dt=0.01
+    scenarios,
+    law="three-input",
+    rmap="robust",
+    limits=None,
+    duration=None,
+    h=DEFAULT_H,
+    record_dt=0.01,
+    leader_recovery=False,
 ):
     """Simulate several scenarios (same number of followers) with the analytic controllers.
 
     Returns a list of :class:`~auvform_env.trajectory.Trajectory`, one per scenario.
-    ``limits`` overrides each scenario's own (``"none"`` or ``"realistic"``).
+    ``limits`` overrides each scenario's own (``"none"`` or ``"realistic"``). ``leader_recovery``
+    turns on the world leader's heading recovery (off here, to reproduce the paper's law; on in
+    the environments); see :func:`auvform_env.control.leader_recovery_law`.
     """
     from auvform_env.trajectory import Trajectory
 
@@ -225,7 +242,7 @@ def simulate_batch(
     if not duration > 0:
         raise ValueError(f"duration must be > 0 (s), got {duration!r}")
     n_steps = int(round(duration / h))
-    p = _pack(scenarios, law, rmap, limits)
+    p = _pack(scenarios, law, rmap, limits, leader_recovery)
     paths, path_idx = [], np.empty(len(scenarios), dtype=np.int64)
     for b, s in enumerate(scenarios):
         if s.path not in paths:
@@ -292,13 +309,22 @@ def simulate_batch(
     return out
 
 
-def simulate(scenario, law="three-input", rmap="robust", limits=None, duration=None, h=DEFAULT_H, record_dt=0.01):
+def simulate(
+    scenario,
+    law="three-input",
+    rmap="robust",
+    limits=None,
+    duration=None,
+    h=DEFAULT_H,
+    record_dt=0.01,
+    leader_recovery=False,
+):
     """Simulate one scenario (object or registered name); see :func:`simulate_batch`."""
     from auvform_env.scenarios import get_scenario
 
     if isinstance(scenario, str):
         scenario = get_scenario(scenario)
-    return simulate_batch([scenario], law, rmap, limits, duration, h, record_dt)[0]
+    return simulate_batch([scenario], law, rmap, limits, duration, h, record_dt, leader_recovery)[0]
 
 
 def closed_loop_rhs(scenario, law="three-input", rmap="robust", limits=None):
