@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 WHEELS := $(wildcard /opt/wheels)
 TORCH_PIN := $(if $(WHEELS),torch==2.13.0 --find-links $(WHEELS),torch)
 
-.PHONY: venv demo test bench lint clean
+.PHONY: venv demo test bench lint clean policies
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -33,3 +33,20 @@ lint: venv
 
 clean:
 	rm -rf $(VENV) demo runs .pytest_cache
+
+# Re-train the shipped policies (fixed seeds; about 10 minutes on 2 cores). See agents/policies/README.md.
+policies: venv
+	$(BIN)/python -m agents.train --total-timesteps 2500000 --seed 0 --out runs/ppoR5 --n-epochs 10 \
+	    --reward-scale 0.01 --log-std-init -0.5 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 2048 \
+	    --eval-every 100000
+	$(BIN)/python -m agents.train --total-timesteps 1000000 --seed 0 --out runs/ppoFT1 --n-epochs 10 \
+	    --reward-scale 0.01 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 4096 --eval-every 100000 \
+	    --init-from runs/ppoR5 --reset-log-std --learning-rate 1e-4 --log-std-init -1.6
+	$(BIN)/python -m agents.train --total-timesteps 1500000 --seed 1 --out runs/ppoFT3 --n-epochs 10 \
+	    --reward-scale 0.01 --gamma 0.97 --action-repeat 5 --n-steps 256 --batch-size 8192 --eval-every 150000 \
+	    --init-from runs/ppoFT1 --reset-log-std --learning-rate 1e-4 --log-std-init -2.0
+	$(BIN)/python -m agents.train --residual --total-timesteps 1000000 --seed 0 --out runs/residualR5 --n-epochs 10 \
+	    --reward-scale 0.01 --log-std-init -1.0 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 2048 \
+	    --eval-every 100000
+	cp runs/ppoFT3/policy.npz agents/policies/ppo_velocity.npz
+	cp runs/residualR5/policy.npz agents/policies/residual_velocity.npz

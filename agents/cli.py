@@ -242,17 +242,55 @@ def cmd_table(args, parser):
 
 
 def demo_runs():
-    """(scenario, law, limits) triples of the demo; extend here (e.g. learned vs baseline)."""
+    """(scenario, law, limits) triples of the demo's analytic part (paper-style figures)."""
     return [("F1", "three-input", "none"), ("F1", "paper", "none")]
 
 
+DEMO_COMPARISON = dict(
+    controllers=("lyapunov", "lyapunov-3in", "ppo", "residual"),
+    scenarios=("F1", "disturbance"),
+    seeds=tuple(range(5)),
+    limits="realistic",
+    init_noise=0.5,
+)
+
+
 def cmd_demo(args, parser):
+    """Analytic F1 figures, then the baseline-vs-learned comparison with the shipped policies."""
+    import time
+
     for name, law, limits in demo_runs():
         out = os.path.join(args.out, f"{name}-{law}-{limits}")
         m = run_scenario(name, out, law=law, limits=limits)
         print(vehicle_table(m))
         print(f"-> figures and metrics.json in {out}/\n")
+    if args.no_compare:
+        return 0
+    from .evaluate import evaluate
+    from .report import write_report
+
+    out = os.path.join(args.out, "comparison")
+    c = DEMO_COMPARISON
+    print(f"comparison: {', '.join(c['controllers'])} on {', '.join(c['scenarios'])}, seeds {list(c['seeds'])}, "
+          f"limits {c['limits']} ...", flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+
+    def progress(r):
+        print(f"  {r['scenario']:<12} seed {r['seed']} {r['controller']:<13} steady RMS {r['steady_rms_m']:.3g} m",
+              flush=True)  # fmt: skip
+
+    evaluate(list(c["controllers"]), list(c["scenarios"]), list(c["seeds"]), c["limits"], out,
+             init_noise=c["init_noise"], progress=progress)  # fmt: skip
+    path = write_report(out)
+    print(f"-> report {path} ({time.perf_counter() - t0:.0f} s)")
     return 0
+
+
+FORWARDED = {
+    "train": ("agents.train", "train a PPO (or residual) follower: auvform train --help"),
+    "evaluate": ("agents.evaluate", "run controllers on the same scenarios/seeds: auvform evaluate --help"),
+    "report": ("agents.report", "Markdown report of an evaluation: auvform report RUN_DIR"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -281,13 +319,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help="also write the table to this Markdown file")
     s.set_defaults(func=cmd_table, subparser=s)
 
-    s = sub.add_parser("demo", help="simulate F1 with both analytic laws and write figures and metrics")
+    s = sub.add_parser("demo", help="F1 paper figures, then baseline-vs-learned comparison and report")
     s.add_argument("--out", default="demo", help="output directory (default demo/)")
+    s.add_argument("--no-compare", action="store_true", help="only the analytic F1 figures")
     s.set_defaults(func=cmd_demo, subparser=s)
+    for name, (_, help_text) in FORWARDED.items():
+        sub.add_parser(name, help=help_text, add_help=False)
     return p
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in FORWARDED:  # learning lives behind the rl extra: import only when asked
+        import importlib
+
+        module = importlib.import_module(FORWARDED[argv[0]][0])
+        return module.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return args.func(args, args.subparser)  # the sub-parser, so errors print its usage

@@ -63,9 +63,23 @@ def make_controller(name: str, config, policy_dir: str | None = None):
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS} or NAME=FILE.npz")
 
 
+def parse_spec(spec: str, default_limits: str):
+    """'F1' -> ('F1', default_limits); 'F1@none' -> ('F1', 'none'): a scenario under given limits."""
+    name, _, lim = spec.partition("@")
+    lim = lim or default_limits
+    if lim not in ("none", "realistic"):
+        raise ValueError(f"limits in scenario spec {spec!r} must be 'none' or 'realistic', got {lim!r}")
+    return name, lim
+
+
 def episode_scenario(name: str, seed: int, limits: str, init_noise: float = 0.0, duration: float | None = None):
-    """The Scenario object (or 'random') of one episode; see the module docstring for seeds."""
+    """The Scenario object (or 'random') of one episode; see the module docstring for seeds.
+
+    ``name`` may carry its limits as ``NAME@none`` / ``NAME@realistic`` (overriding ``limits``).
+    """
     from auvform_env.scenarios import get_scenario
+
+    name, limits = parse_spec(name, limits)
 
     if name == "random":
         return "random"
@@ -85,6 +99,7 @@ def episode_scenario(name: str, seed: int, limits: str, init_noise: float = 0.0,
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
                 duration: float | None = None, name: str | None = None):  # fmt: skip
     """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict)."""
+    from auvform_env.formation import formation_lyapunov
     from auvform_env.parallel_env import parallel_env
     from auvform_env.trajectory import Trajectory
 
@@ -123,7 +138,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         errs.append(err)
         ly = np.empty(N + 1)
         ly[0] = aux[0, 9]
-        ly[1:] = [info[a]["U2"] for a in agents]
+        ly[1:] = formation_lyapunov(e_f[:, 0], e_f[:, 1], e_f[:, 2], batch._gains[6:9], batch._gains[9])
         lyap.append(ly)
         refs.append(path.reference(np.array(t0)))
         ret += [rew[a] for a in agents]
@@ -203,10 +218,11 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     for sc in scenarios:
         for seed in seeds:
             scen = episode_scenario(sc, seed, limits, init_noise, duration)
+            lim = parse_spec(sc, limits)[1]
             for label, brain in brains:
                 t0 = time.perf_counter()
-                traj, ep = run_episode(brain, scen, seed, limits, action_mode, duration, name=label)
-                row = {"controller": label, "scenario": sc, "seed": int(seed), "limits": limits,
+                traj, ep = run_episode(brain, scen, seed, lim, action_mode, duration, name=label)
+                row = {"controller": label, "scenario": sc, "seed": int(seed), "limits": lim,
                        "action_mode": action_mode, "init_noise": float(init_noise),
                        "duration_s": ep["duration_s"], **score_trajectory(traj, ep),
                        "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
@@ -316,7 +332,11 @@ def _seeds(text: str):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--controllers", default=",".join(CONTROLLERS))
-    p.add_argument("--scenarios", default="F1,disturbance,uncertainty")
+    p.add_argument(
+        "--scenarios",
+        default="F1,disturbance,uncertainty",
+        help="comma list; NAME@none / NAME@realistic overrides --limits for that scenario",
+    )
     p.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,1,5")
     p.add_argument("--limits", default="realistic", choices=("none", "realistic"))
     p.add_argument("--action-mode", default="velocity", choices=("velocity", "force"))

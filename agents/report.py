@@ -89,16 +89,17 @@ def _figures(run_dir, meta, rows, scenarios, controllers):
 
     from auvform_env.batch import EnvConfig
 
-    from .evaluate import episode_scenario, make_controller, run_episode
+    from .evaluate import episode_scenario, make_controller, parse_spec, run_episode
 
     fig_dir = os.path.join(run_dir, "figures")
     os.makedirs(fig_dir, exist_ok=True)
-    limits, mode = meta.get("limits", "realistic"), meta.get("action_mode", "velocity")
-    cfg = EnvConfig(limits=limits, action_mode=mode)
+    mode = meta.get("action_mode", "velocity")
     files = []
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for sc in scenarios:
         seed = min(r["seed"] for r in rows if r["scenario"] == sc)
+        limits = parse_spec(sc, meta.get("limits", "realistic"))[1]
+        cfg = EnvConfig(limits=limits, action_mode=mode)
         scen = episode_scenario(sc, seed, limits, meta.get("init_noise", 0.0), meta.get("duration"))
         trajs = {}
         for c in controllers:
@@ -177,7 +178,7 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
     lines = [
         "# Learned vs Lyapunov followers",
         "",
-        f"Limits `{meta.get('limits', rows[0]['limits'])}`, "
+        f"Limits `{meta.get('limits', rows[0]['limits'])}` (a section `NAME@LIMITS` states its own), "
         f"action mode `{meta.get('action_mode', rows[0]['action_mode'])}`,"
         f" seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}) per scenario, start perturbation {meta.get('init_noise', 0)} m.",
         "",

@@ -182,3 +182,19 @@ def test_action_repeat_holds_policy_action(tiny_run):
     np.testing.assert_allclose(acts[3], pol.policy_action(pol.normalize(obs[3])), atol=1e-6)
     pol.reset()
     np.testing.assert_array_equal(pol.act(obs[1]), pol.policy_action(pol.normalize(obs[1])).astype(np.float32))
+
+
+def test_cli_forwards_evaluate_and_report(tmp_path):
+    """`auvform evaluate ... --report` writes the CSV, the report and its figures; NAME@limits works."""
+    from agents.cli import main
+
+    out = tmp_path / "ev"
+    rc = main(["evaluate", "--controllers", "lyapunov-3in,ppo", "--scenarios", "F1@none,F1", "--seeds", "0",
+               "--duration", "3", "--init-noise", "0", "--out", str(out), "--report"])  # fmt: skip
+    assert rc == 0
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4  # header + 2 scenarios x 2 controllers
+    assert {r.split(",")[rows[0].split(",").index("limits")] for r in rows[1:]} == {"none", "realistic"}
+    report = (out / "report.md").read_text()
+    assert "## F1@none" in report and "## F1" in report
+    assert any(p.suffix == ".png" and p.stat().st_size > 0 for p in (out / "figures").iterdir())
