@@ -72,6 +72,20 @@ def parse_spec(spec: str, default_limits: str):
     return name, lim
 
 
+def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: float | None = None):
+    """``random-N``: a random-family scenario *unlike training*: N followers on wider slots (2-5 m).
+
+    Training uses 3 followers with slots at 1.5-4 m; this draws layouts and team sizes the policy
+    never saw, from the seed (the same concrete scenario for every controller).
+    """
+    from auvform_env.batch import RandomSpec, random_scenario
+
+    spec = RandomSpec(n_followers=n_followers, rho_range=(2.0, 5.0), min_slot_gap=1.5,
+                      duration=float(duration) if duration is not None else 30.0)  # fmt: skip
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xBEEF, n_followers]))
+    return random_scenario(rng, spec, limits).with_options(name=f"random-{n_followers}")
+
+
 def episode_scenario(name: str, seed: int, limits: str, init_noise: float = 0.0, duration: float | None = None):
     """The Scenario object (or 'random') of one episode; see the module docstring for seeds.
 
@@ -80,9 +94,10 @@ def episode_scenario(name: str, seed: int, limits: str, init_noise: float = 0.0,
     from auvform_env.scenarios import get_scenario
 
     name, limits = parse_spec(name, limits)
-
     if name == "random":
         return "random"
+    if name.startswith("random-"):
+        return unseen_random_scenario(int(name.split("-", 1)[1]), seed, limits, duration)
     s = get_scenario(name)
     if init_noise > 0:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA11F]))
