@@ -22,6 +22,7 @@ class FormationVecEnv(VecEnv):
         self.n = self.batch.n
         obs_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
         act_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.render_mode = None  # read by SB3 through get_attr during __init__
         super().__init__(num_scenarios * self.n, obs_space, act_space)
         self._actions = None
         self._next_seed = None
