@@ -81,7 +81,9 @@ def _fmt_diverged(summary):
     return "yes" if t is None else f"yes @ {t:.2f} s"
 
 
-def run_scenario(name, out_dir, law="three-input", limits=None, rmap="robust", duration=None, quiet=False):
+def run_scenario(
+    name, out_dir, law="three-input", limits=None, rmap="robust", duration=None, quiet=False, leader_recovery=False
+):
     """Simulate ``name`` with the analytic controllers; write metrics.json and the four figures to ``out_dir``.
 
     Returns the metrics dict written (``trajectory_metrics`` plus the run's settings and wall times).
@@ -105,7 +107,7 @@ def run_scenario(name, out_dir, law="three-input", limits=None, rmap="robust", d
     wall["compile_s"] = time.perf_counter() - t0
     say(f"[{name}]   done in {wall['compile_s']:.2f} s; simulating {duration:g} s (law {law}, limits {limits}) ...")
     t0 = time.perf_counter()
-    traj = simulate(scenario, law=law, rmap=rmap, limits=limits, duration=duration)
+    traj = simulate(scenario, law=law, rmap=rmap, limits=limits, duration=duration, leader_recovery=leader_recovery)
     wall["simulate_s"] = time.perf_counter() - t0
     say(f"[{name}]   done in {wall['simulate_s']:.2f} s; scoring and plotting ...")
     t0 = time.perf_counter()
@@ -171,7 +173,9 @@ def table_row(name, limits, law, summary) -> str:
     )
 
 
-def acceptance_table(limits=LIMIT_CHOICES, laws=LAW_CHOICES, rmap="robust", progress=None) -> str:
+def acceptance_table(
+    limits=LIMIT_CHOICES, laws=LAW_CHOICES, rmap="robust", progress=None, leader_recovery=False
+) -> str:
     """Markdown table over every registered scenario x ``limits`` x ``laws`` (analytic controllers)."""
     from auvform_env.metrics import trajectory_metrics
     from baselines.closed_loop import simulate
@@ -180,6 +184,7 @@ def acceptance_table(limits=LIMIT_CHOICES, laws=LAW_CHOICES, rmap="robust", prog
     lines = [
         "Forces are F_u/F_v/tau_r (N, N, N m); settle = time after which the position error stays under 0.05 m;",
         "steady RMS over the last third of the run; min sep = closest approach of any two vehicles.",
+        f"Leader heading recovery: {'on' if leader_recovery else 'off (the paper law)'}; rmap {rmap}.",
         "",
         TABLE_HEADER,
         "|" + "---|" * TABLE_HEADER.count(" | ") + "---|",
@@ -188,7 +193,7 @@ def acceptance_table(limits=LIMIT_CHOICES, laws=LAW_CHOICES, rmap="robust", prog
         for lim in limits:
             for law in laws:
                 t0 = time.perf_counter()
-                traj = simulate(scenario, law=law, rmap=rmap, limits=lim)
+                traj = simulate(scenario, law=law, rmap=rmap, limits=lim, leader_recovery=leader_recovery)
                 lines.append(table_row(name, lim, law, trajectory_metrics(traj)["summary"]))
                 if progress:
                     progress(f"{name:<12} limits {lim:<9} law {law:<11} {time.perf_counter() - t0:6.2f} s")
@@ -217,7 +222,15 @@ def cmd_simulate(args, parser):
         parser.error(f"--duration must be > 0 (s), got {args.duration!r}")
     out = args.out or os.path.join("out", args.name)
     t0 = time.perf_counter()
-    m = run_scenario(args.name, out, law=args.law, limits=args.limits, rmap=args.rmap, duration=args.duration)
+    m = run_scenario(
+        args.name,
+        out,
+        law=args.law,
+        limits=args.limits,
+        rmap=args.rmap,
+        duration=args.duration,
+        leader_recovery=args.leader_recovery,
+    )
     print()
     print(vehicle_table(m))
     print(f"\nwrote {os.path.join(out, 'metrics.json')} and {', '.join(m['figures'])} in {out}/")
@@ -229,7 +242,7 @@ def cmd_table(args, parser):
     def progress(msg):
         print(msg, file=sys.stderr, flush=True)
 
-    text = acceptance_table(args.limits, args.law, args.rmap, progress=progress)
+    text = acceptance_table(args.limits, args.law, args.rmap, progress=progress, leader_recovery=args.leader_recovery)
     print(text)
     if args.out:
         d = os.path.dirname(args.out)
@@ -310,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--law", choices=LAW_CHOICES, default="three-input", help="follower law (default three-input)")
     s.add_argument("--limits", choices=LIMIT_CHOICES, default=None, help="actuator limits (default: the scenario's)")
     s.add_argument("--rmap", choices=RMAP_CHOICES, default="robust", help="leader Eq. 10 r map (default robust)")
+    s.add_argument("--leader-recovery", action="store_true", help="the envs' leader heading recovery (off: paper)")
     s.set_defaults(func=cmd_simulate, subparser=s)
 
     s = sub.add_parser("table", help="acceptance table: every scenario x limits x law, as Markdown")
@@ -317,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--law", type=_csv_choices(LAW_CHOICES), default=list(LAW_CHOICES), help="three-input,paper")
     s.add_argument("--rmap", choices=RMAP_CHOICES, default="robust")
     s.add_argument("--out", default=None, help="also write the table to this Markdown file")
+    s.add_argument("--leader-recovery", action="store_true", help="the envs' leader heading recovery (off: paper)")
     s.set_defaults(func=cmd_table, subparser=s)
 
     s = sub.add_parser("demo", help="F1 paper figures, then baseline-vs-learned comparison and report")
