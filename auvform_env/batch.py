@@ -37,15 +37,16 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import get_num_threads, kernel
 from .dynamics import jit_wrap_angle
 from .formation import formation_error, slot
 from .params import get_limits
 from .references import RadialPath
 from .scenarios import SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
-from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, gains_vector
+from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel, gains_vector
 
 OBS_LAYOUT_VERSION = 1
+PARALLEL_MIN_ENVS = 64  # below this, thread start-up costs more than it saves
 OBS_NAMES = (
     "e_x", "e_y", "e_phi", "sin_psi", "cos_psi", "u_i", "v_i", "r_i", "u", "v", "r",
     "rho_d", "sin_phi_d", "cos_phi_d", "phi_d_rate",
@@ -467,9 +468,13 @@ class FormationBatch:
             raise RuntimeError("step() on an environment whose episode has ended: reset it first")
         clipped = np.any(np.abs(a) > 1.0, axis=-1)
         a = np.clip(a, -1.0, 1.0)
-        advance(self.y, self.t, self.path_params, self._reference_table(), a * self._scale, self.mode, self._gains,
-                self._rmap, self._c_nom, self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h,
-                self.config.substeps, self.aux, self._ok)  # fmt: skip
+        # Environments are independent: large batches use every numba thread (identical results).
+        threads = get_num_threads() if self.num_envs >= PARALLEL_MIN_ENVS else 1
+        (advance_parallel if threads > 1 else advance)(
+            self.y, self.t, self.path_params, self._reference_table(), a * self._scale, self.mode, self._gains,
+            self._rmap, self._c_nom, self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h,
+            self.config.substeps, self.aux, self._ok, threads,
+        )  # fmt: skip
         self.t += self.config.control_dt
         self.steps += 1
         finite = np.empty(self.num_envs, dtype=bool)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jitable, kernel
+from ._jit import jitable, kernel, parallel_kernel, prange
 from .control import (
     leader_kinematic_law,
     leader_recovery_law,
@@ -168,15 +168,16 @@ def reference_at(t, b, k, path_params, ref_table):
     return r[0], r[1], r[2], r[3], r[4], r[5], r[6]
 
 
-@kernel
-def advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin, dwin, cur_a, fmax_a, vmax_a,
-            h, substeps, aux_out, ok):  # fmt: skip
+def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin, dwin, cur_a, fmax_a, vmax_a,
+             h, substeps, aux_out, ok, n_chunks):  # fmt: skip
     """Integrate B environments over ``substeps`` RK4 steps of ``h`` with held inputs u_in (B, N, 3).
 
     y (B, 6 + 6N) in place; t (B,) start times; path_params (B, 6) RadialPath parameters (NaN
     rows use ref_table (B, 2 substeps + 1, 7), the reference every h/2 from t); aux_out
     (B, N + 1, 10) receives commands/forces at the start of the period; ok[b] is set False on
-    numerical blow-up (non-finite or |state| > 1e6).
+    numerical blow-up (non-finite or |state| > 1e6). Environments are independent: they are
+    split into ``n_chunks`` contiguous chunks, each with its own scratch, run in parallel by
+    :data:`advance_parallel` (results are identical for any chunking).
     """
     nb, ns = y.shape
     n = u_in.shape[1]
@@ -185,48 +186,54 @@ def advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin, 
     c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
     fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
     vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
-    k1 = np.empty(ns)
-    k2 = np.empty(ns)
-    k3 = np.empty(ns)
-    k4 = np.empty(ns)
-    yt = np.empty(ns)
-    yb = np.empty(ns)
-    aux = np.empty((n + 1, N_AUX))
-    for b in range(nb):
-        ok[b] = True
-        cur = (cur_a[b, 0], cur_a[b, 1])
-        for i in range(ns):
-            yb[i] = y[b, i]
-        for k in range(substeps):
-            tk = t[b] + k * h
-            th = tk + 0.5 * h
-            t1 = tk + h
-            ref0 = reference_at(tk, b, 2 * k, path_params, ref_table)
-            refh = reference_at(th, b, 2 * k + 1, path_params, ref_table)
-            ref1 = reference_at(t1, b, 2 * k + 2, path_params, ref_table)
-            c0 = plant_coefficients(tk, c_nom, pwin, b)
-            ch = plant_coefficients(th, c_nom, pwin, b)
-            c1 = plant_coefficients(t1, c_nom, pwin, b)
-            fd0 = disturbance_force(tk, dwin, b)
-            fdh = disturbance_force(th, dwin, b)
-            fd1 = disturbance_force(t1, dwin, b)
-            zoh_rhs(tk, yb, k1, aux, ref0, u_in, b, mode, gains, rmap, c_nom, c0, fd0, cur, fmax, vmax)
-            if k == 0:
-                aux_out[b] = aux
+    size = (nb + n_chunks - 1) // n_chunks
+    for chunk in prange(n_chunks):
+        k1 = np.empty(ns)
+        k2 = np.empty(ns)
+        k3 = np.empty(ns)
+        k4 = np.empty(ns)
+        yt = np.empty(ns)
+        yb = np.empty(ns)
+        aux = np.empty((n + 1, N_AUX))
+        for b in range(chunk * size, min(nb, (chunk + 1) * size)):
+            ok[b] = True
+            cur = (cur_a[b, 0], cur_a[b, 1])
             for i in range(ns):
-                yt[i] = yb[i] + 0.5 * h * k1[i]
-            zoh_rhs(th, yt, k2, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
+                yb[i] = y[b, i]
+            for k in range(substeps):
+                tk = t[b] + k * h
+                th = tk + 0.5 * h
+                t1 = tk + h
+                ref0 = reference_at(tk, b, 2 * k, path_params, ref_table)
+                refh = reference_at(th, b, 2 * k + 1, path_params, ref_table)
+                ref1 = reference_at(t1, b, 2 * k + 2, path_params, ref_table)
+                c0 = plant_coefficients(tk, c_nom, pwin, b)
+                ch = plant_coefficients(th, c_nom, pwin, b)
+                c1 = plant_coefficients(t1, c_nom, pwin, b)
+                fd0 = disturbance_force(tk, dwin, b)
+                fdh = disturbance_force(th, dwin, b)
+                fd1 = disturbance_force(t1, dwin, b)
+                zoh_rhs(tk, yb, k1, aux, ref0, u_in, b, mode, gains, rmap, c_nom, c0, fd0, cur, fmax, vmax)
+                if k == 0:
+                    aux_out[b] = aux
+                for i in range(ns):
+                    yt[i] = yb[i] + 0.5 * h * k1[i]
+                zoh_rhs(th, yt, k2, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
+                for i in range(ns):
+                    yt[i] = yb[i] + 0.5 * h * k2[i]
+                zoh_rhs(th, yt, k3, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
+                for i in range(ns):
+                    yt[i] = yb[i] + h * k3[i]
+                zoh_rhs(t1, yt, k4, aux, ref1, u_in, b, mode, gains, rmap, c_nom, c1, fd1, cur, fmax, vmax)
+                for i in range(ns):
+                    yb[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+                    if not (abs(yb[i]) < 1e6):
+                        ok[b] = False
+                if not ok[b]:
+                    break
             for i in range(ns):
-                yt[i] = yb[i] + 0.5 * h * k2[i]
-            zoh_rhs(th, yt, k3, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
-            for i in range(ns):
-                yt[i] = yb[i] + h * k3[i]
-            zoh_rhs(t1, yt, k4, aux, ref1, u_in, b, mode, gains, rmap, c_nom, c1, fd1, cur, fmax, vmax)
-            for i in range(ns):
-                yb[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-                if not (abs(yb[i]) < 1e6):
-                    ok[b] = False
-            if not ok[b]:
-                break
-        for i in range(ns):
-            y[b, i] = yb[i]
+                y[b, i] = yb[i]
+
+
+advance = kernel(_advance)
+advance_parallel = parallel_kernel(_advance)
