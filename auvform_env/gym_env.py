@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+from .rendering_env import RenderMixin
 
 _INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped")
 _ENV_INFO_KEYS = ("U1_leader", "numerical_error", "formation_lost", "collision", "t")
@@ -33,7 +34,7 @@ def _config(options) -> EnvConfig:
     return EnvConfig.from_options(**options)
 
 
-class AUVFormationEnv(gym.Env):
+class AUVFormationEnv(RenderMixin, gym.Env):
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(self, render_mode=None, **options):
@@ -61,21 +62,6 @@ class AUVFormationEnv(gym.Env):
         out.update({k: info[k][0].item() for k in _ENV_INFO_KEYS})
         return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
 
-    def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode")
-            return None
-        from .rendering_env import FrameRenderer
-
-        if self._renderer is None:
-            self._renderer = FrameRenderer(human=self.render_mode == "human")
-        frame = self._renderer.draw(self.batch.snapshot(0))
-        return None if self.render_mode == "human" else frame
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 class AUVFormationVectorEnv(VectorEnv):

@@ -19,9 +19,10 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from .batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+from .rendering_env import RenderMixin
 
 
-class AUVFormationParallelEnv(ParallelEnv):
+class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
     metadata = {"name": "auvform_v0", "render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(self, render_mode=None, **options):
@@ -86,21 +87,6 @@ class AUVFormationParallelEnv(ParallelEnv):
             self.render()
         return observations, rewards, terminations, truncations, infos
 
-    def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode")
-            return None
-        from .rendering_env import FrameRenderer
-
-        if self._renderer is None:
-            self._renderer = FrameRenderer(human=self.render_mode == "human")
-        frame = self._renderer.draw(self.batch.snapshot(0))
-        return None if self.render_mode == "human" else frame
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
     def state(self):
         return self.batch.y[0].astype(np.float32)

@@ -8,6 +8,28 @@ from __future__ import annotations
 import numpy as np
 
 
+class RenderMixin:
+    """render()/close() of the single-batch envs: draws env 0 of ``self.batch`` (None in human mode)."""
+
+    _renderer = None
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode")
+            return None
+        if self._renderer is None:
+            self._renderer = FrameRenderer(human=self.render_mode == "human")
+        frame = self._renderer.draw(self.batch.snapshot(0))
+        return None if self.render_mode == "human" else frame
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
 class FrameRenderer:
     def __init__(self, human=False, size=(6, 6), dpi=80):
         import matplotlib
