@@ -1,4 +1,4 @@
-"""Environment throughput against MPE2 and VMAS, single-threaded (torch.set_num_threads(1)).
+"""Environment throughput against MPE2 and VMAS, one thread each side, and both cores each side.
 
 Prints in one run:
 
@@ -13,10 +13,11 @@ Prints in one run:
     N in (1, 4, 16).
 
 agent-steps = envs x agents x steps; an env-step advances one environment by one control
-period (ours: 0.02 s = 10 RK4 substeps of every vehicle; MPE/VMAS: one physics step of 0.1 s).
+period (ours: 0.02 s = 4 RK4 substeps of every vehicle; MPE/VMAS: one physics step of 0.1 s).
 Every number is the best of ``--repeats`` timed windows of ``--seconds`` each, after warm-up; the
 two sides of a comparison are timed in alternation, so a varying machine load hits both.
-Our kernels are single-threaded numba (no prange), so every side runs on one core.
+The headline rows pin both sides to one thread (numba.set_num_threads(1), torch.set_num_threads(1));
+a second row gives both sides every core (our batches of >= 64 envs run in numba threads).
 
 Usage: ``python benchmarks/bench_envs.py [--seconds 1.5] [--repeats 2] [--quick]``
 (needs the ``bench`` extra: ``pip install mpe2 vmas``).
@@ -187,13 +188,26 @@ def main(argv=None):
     rows.append(("(a) single env, parallel API", "env-steps/s", "F2-1, N=4, Lyapunov", a_ours,
                  "MPE2 simple_spread_v3 N=6", a_mpe))  # fmt: skip
 
+    import numba
+
     B = 1024
+    cores = os.cpu_count() or 1
+    numba.set_num_threads(1)
     b_ours, b_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"(b) batched B={B}", "agent-steps/s", "random family, N=5", b_ours, "VMAS simple_spread N=6", b_vmas))
+    rows.append((f"(b) batched B={B}, 1 thread", "agent-steps/s", "random family, N=5", b_ours,
+                 "VMAS simple_spread N=6", b_vmas))  # fmt: skip
+    numba.set_num_threads(cores)
+    torch.set_num_threads(cores)
+    b2_ours, b2_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append((f"    B={B}, {cores} threads each", "agent-steps/s", "random family, N=5", b2_ours,
+                 "VMAS simple_spread N=6", b2_vmas))  # fmt: skip
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)
     # context, not a target: the same physics work per step as VMAS's single integration step
     b1_ours, b1_vmas = compare([lambda: ours_batch(B, 5, substeps=1), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"    (info) B={B}, substeps=1", "agent-steps/s", "N=5, 1 RK4 step/0.02 s", b1_ours,
+    rows.append(("    (info) substeps=1, 1 thread", "agent-steps/s", "N=5, 1 RK4 step/0.02 s", b1_ours,
                  "VMAS simple_spread N=6", b1_vmas))  # fmt: skip
+    numba.set_num_threads(cores)
 
     w = (30, 14, 22, 10, 26, 10, 8)
     line = "  ".join(f"{{:<{x}}}" for x in w)
@@ -203,7 +217,7 @@ def main(argv=None):
     for name, unit, what, ours, ref_name, ref in rows:
         print(line.format(name, unit, what, fmt(ours), ref_name, fmt(ref), f"{ours / ref:.1f}x"))
     print(
-        "ours per env-step: 10 RK4 substeps (40 RHS evaluations) of every vehicle, leader autopilot and Eq. 16 "
+        "ours per env-step: 4 RK4 substeps (16 RHS evaluations) of every vehicle, leader autopilot and Eq. 16 "
         "loops included; MPE2/VMAS: one integration step of point masses."
     )
     targets = ((a_ours / a_mpe, 5.0, "(a) vs MPE2"), (b_ours / b_vmas, 3.0, "(b) vs VMAS"))
@@ -212,7 +226,7 @@ def main(argv=None):
     Bs = (1, 16, 256, 1024, 4096) if args.quick else (1, 16, 256, 1024, 4096, 16384)
     Ns = (1, 4, 16)
     print()
-    print("(c) our batched throughput, agent-steps/s (env-steps/s = agent-steps/s / N)")
+    print(f"(c) our batched throughput, agent-steps/s (env-steps/s = agent-steps/s / N); {cores} numba threads for B >= 64")
     head = "  ".join([f"{'B':>6}"] + [f"{'N=' + str(n):>10}" for n in Ns] + [f"{'env-steps/s N=4':>16}"])
     print(head)
     print("-" * len(head))
