@@ -226,7 +226,7 @@ def main(argv=None):
     Bs = (1, 16, 256, 1024, 4096) if args.quick else (1, 16, 256, 1024, 4096, 16384)
     Ns = (1, 4, 16)
     print()
-    print(f"(c) our batched throughput, agent-steps/s (env-steps/s = agent-steps/s / N); {cores} numba threads for B >= 64")
+    print(f"(c) our batched throughput, agent-steps/s (env-steps/s = agent-steps/s / N); {cores} threads, B >= 64")
     head = "  ".join([f"{'B':>6}"] + [f"{'N=' + str(n):>10}" for n in Ns] + [f"{'env-steps/s N=4':>16}"])
     print(head)
     print("-" * len(head))
