@@ -403,9 +403,14 @@ class FormationBatch:
         new = {b: scenarios[b] if b in scenarios else self._scenario_for(b) for b in idx}
         self._grow_windows(max((len(s.param_changes) for s in new.values()), default=1),
                            max((len(s.disturbances) for s in new.values()), default=1))  # fmt: skip
+        shared = next((s for s in self.scenarios if s is not None), next(iter(new.values()), None))
         for b, s in new.items():
             if s.n_followers != self.n:
                 raise ValueError(f"scenario {s.name!r} has {s.n_followers} followers, the env was built for {self.n}")
+            # one set of limits, gains and vehicle parameters per batch (the kernels take them once)
+            for f in ("limits", "gains", "vehicle"):
+                if getattr(s, f) != getattr(shared, f):
+                    raise ValueError(f"scenario {s.name!r}: {f} must be the same for every env of a batch")
             self.scenarios[b] = s
             self.y[b, :6] = s.leader0
             self.y[b, 6:] = np.concatenate([np.asarray(f, float) for f in s.followers0])
