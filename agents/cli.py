@@ -61,17 +61,9 @@ def _fmt_force(v):
     if v is None:
         return "-"
 
-    def one(x):
-        if x is None:
-            return "-"
-        a = abs(x)
-        if a >= 1e6:
-            return f"{x / 1e6:.3g}M"
-        if a >= 1e3:
-            return f"{x / 1e3:.3g}k"
-        return f"{x:.3g}"
+    from auvform_env.rendering import fmt_si
 
-    return "/".join(one(x) for x in v)
+    return "/".join("-" if x is None else fmt_si(x, sep="") for x in v)
 
 
 def _fmt_diverged(summary):

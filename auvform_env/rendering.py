@@ -64,13 +64,13 @@ def _transient_end(traj, tol: float = 0.05) -> float:
     return float(np.clip(end, min(1.0, span / 4), span / 3))
 
 
-def _fmt_si(x: float, unit: str) -> str:
+def fmt_si(x: float, unit: str = "", sep: str = " ") -> str:
+    """3 significant digits with a k/M prefix: fmt_si(66763, "N") -> '66.8 kN'; sep="" -> '66.8k'."""
     ax = abs(x)
-    if ax >= 1e6:
-        return f"{x / 1e6:.3g} M{unit}"
-    if ax >= 1e3:
-        return f"{x / 1e3:.3g} k{unit}"
-    return f"{x:.3g} {unit}"
+    for div, prefix in ((1e6, "M"), (1e3, "k")):
+        if ax >= div:
+            return f"{x / div:.3g}{sep}{prefix}{unit}"
+    return f"{x:.3g}{sep}{unit}".rstrip()
 
 
 def plot_trajectories(traj, ax=None, every_s: float = 5.0, show_slots: bool = False):
@@ -180,7 +180,7 @@ def _peak_note(t, ys, names, units):
         if a[k] > best[0]:
             best = (float(a[k]), i, k)
     _, i, k = best
-    return f"clipped: peak {names[i]} = {_fmt_si(float(ys[i][k]), units[i])} at t = {t[k]:.2f} s"
+    return f"clipped: peak {names[i]} = {fmt_si(float(ys[i][k]), units[i])} at t = {t[k]:.2f} s"
 
 
 def _clip_with_inset(ax, t, ys, colours, t_tr, floor, names, units):
