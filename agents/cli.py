@@ -281,8 +281,9 @@ def cmd_demo(args, parser):
     t0 = time.perf_counter()
 
     def progress(r):
-        print(f"  {r['scenario']:<12} seed {r['seed']} {r['controller']:<13} steady RMS {r['steady_rms_m']:.3g} m",
-              flush=True)  # fmt: skip
+        end = "collision" if r["collision"] else "formation lost" if r["formation_lost"] else None
+        res = f"ended early: {end}" if end else f"steady RMS {r['steady_rms_m']:.3g} m"
+        print(f"  {r['scenario']:<12} seed {r['seed']} {r['controller']:<13} {res}", flush=True)
 
     evaluate(list(c["controllers"]), list(c["scenarios"]), list(c["seeds"]), c["limits"], out,
              init_noise=c["init_noise"], progress=progress)  # fmt: skip
