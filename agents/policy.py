@@ -46,6 +46,21 @@ def _actor_layers(policy):
     return ws, bs, acts
 
 
+def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
+    """The residual controller's action: clip(base + g * scale * clip(policy_action, -1, 1), -1, 1).
+
+    ``gate_m`` > 0 makes the correction vanish on the formation: g = tanh(|e_xy| / gate_m) per
+    follower (e_xy = observation indices 0-1), so at zero error the action is the Lyapunov law's
+    and its certificate holds locally, while large errors (disturbances, model error) get the full
+    learned correction. ``gate_m`` = 0 is the ungated residual (g = 1).
+    """
+    corr = scale * np.clip(np.asarray(policy_action, float), -1.0, 1.0)
+    if gate_m > 0 and obs is not None:
+        e = np.hypot(np.asarray(obs, float)[..., 0], np.asarray(obs, float)[..., 1])
+        corr = corr * np.tanh(e / gate_m)[..., None]
+    return np.clip(base + corr, -1.0, 1.0).astype(np.float32)
+
+
 def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
     """Write ``model``'s deterministic actor and ``vecnormalize``'s obs statistics to ``path`` (.npz)."""
     import auvform_env
@@ -78,7 +93,8 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
     meta = dict(meta or {})
     tc = meta.get("train_config", {})
     reserved = ("format", "obs_layout_version", "obs_names", "obs_dim", "action_mode", "control_dt", "residual",
-                "residual_scale", "action_repeat", "activations", "package_version", "algorithm")  # fmt: skip
+                "residual_scale", "residual_gate_m", "action_repeat", "activations", "package_version",
+                "algorithm")  # fmt: skip
     record = {
         **{k: v for k, v in meta.items() if k not in reserved},
         "format": FORMAT,
@@ -89,6 +105,7 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
         "control_dt": meta.get("control_dt", 0.02),
         "residual": bool(meta.get("residual", tc.get("residual", False))),
         "residual_scale": float(meta.get("residual_scale", tc.get("residual_scale", 0.0))),
+        "residual_gate_m": float(meta.get("residual_gate_m", tc.get("residual_gate_m", 0.0))),
         "action_repeat": int(meta.get("action_repeat", tc.get("action_repeat", 1))),
         "activations": acts,
         "package_version": auvform_env.__version__,
@@ -126,6 +143,7 @@ class NumpyPolicy:
         self.obs_eps = float(arrays["obs_eps"])
         self.residual = bool(meta.get("residual", False))
         self.residual_scale = float(meta.get("residual_scale", 0.0))
+        self.residual_gate = float(meta.get("residual_gate_m", 0.0))
         self.action_mode = meta.get("action_mode", "velocity")
         self.control_dt = float(meta.get("control_dt", 0.02))
         self.action_repeat = int(meta.get("action_repeat", 1))
@@ -195,7 +213,7 @@ class NumpyPolicy:
         else:
             a = self.policy_action(self.normalize(obs))
         if self.residual:
-            a = np.clip(self._baseline.act(obs) + self.residual_scale * a, -1.0, 1.0)
+            a = residual_action(self._baseline.act(obs), a, self.residual_scale, obs, self.residual_gate)
         return a.astype(np.float32)
 
     def __repr__(self):

@@ -39,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.policy import residual_action  # numpy only; the exported policy applies the same function
+
 CHECKPOINT_DIR = "checkpoint"
 
 
@@ -76,6 +78,9 @@ class TrainConfig:
     """learn a correction of the three-input Lyapunov law instead of the whole action"""
     residual_scale: float = 0.3
     """bound on the learned correction, as a fraction of the action range (action units)"""
+    residual_gate_m: float = 0.0
+    """0: ungated residual; > 0: the correction is scaled by tanh(|e_xy| / residual_gate_m), so it vanishes
+    on the formation and the Lyapunov law (and its local certificate) is untouched there"""
     learning_rate: float = 3e-4
     """Adam learning rate (constant, so that resuming needs no schedule state)"""
     n_steps: int = 128
@@ -189,12 +194,8 @@ def _vec_env_wrapper():
     return VecEnvWrapper
 
 
-def residual_action(base, policy_action, scale):
-    """The residual controller's action: clip(base + scale * clip(policy_action, -1, 1), -1, 1)."""
-    return np.clip(base + scale * np.clip(policy_action, -1.0, 1.0), -1.0, 1.0).astype(np.float32)
 
-
-def make_residual_env(venv, scale: float, env_config):
+def make_residual_env(venv, scale: float, env_config, gate_m: float = 0.0):
     """Wrap a raw (unnormalised) VecEnv so that its actions are residuals on the three-input Lyapunov law."""
     from baselines.brains import LyapunovFollower
 
@@ -204,6 +205,7 @@ def make_residual_env(venv, scale: float, env_config):
         def __init__(self, venv, scale, env_config):
             super().__init__(venv)
             self.scale = float(scale)
+            self.gate_m = float(gate_m)
             self.baseline = LyapunovFollower("three-input", config=env_config)
             self._obs = None
 
@@ -214,7 +216,7 @@ def make_residual_env(venv, scale: float, env_config):
 
         def step_async(self, actions):
             base = self.baseline.act(self._obs)
-            self.venv.step_async(residual_action(base, np.asarray(actions), self.scale))
+            self.venv.step_async(residual_action(base, np.asarray(actions), self.scale, self._obs, self.gate_m))
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
@@ -295,7 +297,7 @@ def build_env(cfg: TrainConfig, monitor_path: str | None = None):
     venv = FormationVecEnv(ec, cfg.num_scenarios)
     venv.seed(cfg.seed)
     if cfg.residual:
-        venv = make_residual_env(venv, cfg.residual_scale, ec)
+        venv = make_residual_env(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
     if cfg.action_repeat > 1:
         venv = make_repeat_env(venv, cfg.action_repeat)
     venv = VecMonitor(venv, filename=monitor_path)
@@ -342,7 +344,7 @@ def rollout_batch(act_fn, env_config, num_envs: int, seed: int, settle_frac: flo
     return ret, steady
 
 
-def _sb3_act_fn(model, vecnorm, residual: bool, scale: float, env_config, repeat: int = 1):
+def _sb3_act_fn(model, vecnorm, residual: bool, scale: float, env_config, repeat: int = 1, gate_m: float = 0.0):
     """Deterministic action function on raw observations, as the exported policy computes it
     (a fresh one per episode: with ``repeat`` > 1 it holds the policy action for ``repeat`` calls)."""
     from baselines.brains import LyapunovFollower
@@ -356,7 +358,7 @@ def _sb3_act_fn(model, vecnorm, residual: bool, scale: float, env_config, repeat
         state["n"] += 1
         a = state["held"]
         if residual:
-            a = residual_action(base.act(obs), a, scale)
+            a = residual_action(base.act(obs), a, scale, obs, gate_m)
         return a
 
     return act
@@ -450,7 +452,9 @@ class _Trainer:
         cfg = self.cfg
         self.last_eval = n
         ec = cfg.env_config()
-        act = _sb3_act_fn(self.model, self.vecnorm, cfg.residual, cfg.residual_scale, ec, cfg.action_repeat)
+        act = _sb3_act_fn(
+            self.model, self.vecnorm, cfg.residual, cfg.residual_scale, ec, cfg.action_repeat, cfg.residual_gate_m
+        )
         rets, rms = [], []
         if cfg.scenario == "random":
             for s in cfg.eval_seeds:
@@ -478,7 +482,9 @@ class _Trainer:
             from auvform_env.batch import EnvConfig
 
             f1 = EnvConfig(scenario="F1", limits=cfg.limits, action_mode=cfg.action_mode)
-            act1 = _sb3_act_fn(self.model, self.vecnorm, cfg.residual, cfg.residual_scale, f1, cfg.action_repeat)
+            act1 = _sb3_act_fn(
+                self.model, self.vecnorm, cfg.residual, cfg.residual_scale, f1, cfg.action_repeat, cfg.residual_gate_m
+            )
             r, e = rollout_batch(act1, f1, 1, 0)
             row["f1_steady_rms_max"] = float(np.max(e)) if np.isfinite(e).all() else float("nan")
             row["f1_return_mean"] = float(np.mean(r))
@@ -613,7 +619,8 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
         meta = {"train_config": cfg.to_json(), "num_timesteps": int(n), "wall_s": trainer.wall(),
                 "action_mode": cfg.action_mode, "control_dt": cfg.env_config().control_dt,
                 "env_substeps": cfg.env_config().substeps,
-                "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0}  # fmt: skip
+                "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0,
+                "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0}  # fmt: skip
         export_policy(model, vecnorm, meta, os.path.join(out, "policy.npz"))
     return out
 

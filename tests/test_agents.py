@@ -198,3 +198,17 @@ def test_cli_forwards_evaluate_and_report(tmp_path):
     report = (out / "report.md").read_text()
     assert "## F1@none" in report and "## F1" in report
     assert any(p.suffix == ".png" and p.stat().st_size > 0 for p in (out / "figures").iterdir())
+
+
+def test_gated_residual_vanishes_on_the_formation():
+    """With a gate, zero formation error gives exactly the Lyapunov action; large errors the full correction."""
+    from agents.policy import residual_action
+
+    base = np.array([[0.2, -0.1, 0.05], [0.2, -0.1, 0.05]], dtype=np.float32)
+    corr = np.ones((2, 3))
+    obs = np.zeros((2, 15), dtype=np.float32)
+    obs[1, 0] = 10.0  # 10 m error
+    out = residual_action(base, corr, 0.3, obs, gate_m=0.3)
+    np.testing.assert_array_equal(out[0], base[0])
+    np.testing.assert_allclose(out[1], base[1] + 0.3, atol=1e-6)
+    np.testing.assert_allclose(residual_action(base, corr, 0.3), np.clip(base + 0.3, -1, 1), atol=1e-7)
