@@ -45,8 +45,9 @@ policies: venv
 	$(BIN)/python -m agents.train --total-timesteps 1500000 --seed 1 --out runs/ppoFT3 --n-epochs 10 \
 	    --reward-scale 0.01 --gamma 0.97 --action-repeat 5 --n-steps 256 --batch-size 8192 --eval-every 150000 \
 	    --init-from runs/ppoFT1 --reset-log-std --learning-rate 1e-4 --log-std-init -2.0
-	$(BIN)/python -m agents.train --residual --total-timesteps 1000000 --seed 0 --out runs/residualR5 --n-epochs 10 \
-	    --reward-scale 0.01 --log-std-init -1.0 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 2048 \
-	    --eval-every 100000
+	$(BIN)/python -m agents.train --residual --residual-scale 1.0 --residual-gate-m 0.3 --total-timesteps 2000000 \
+	    --seed 0 --out runs/residualG --n-epochs 10 --reward-scale 0.01 --log-std-init -1.0 --gamma 0.97 \
+	    --action-repeat 5 --n-steps 128 --batch-size 2048 --eval-every 200000 \
+	    --random-options '{"disturbance_prob": 0.5, "disturbance_max": 2500.0, "mass_change_prob": 0.3, "mass_factor_range": [1.0, 16.0]}'
 	cp runs/ppoFT3/policy.npz agents/policies/ppo_velocity.npz
-	cp runs/residualR5/policy.npz agents/policies/residual_velocity.npz
+	cp runs/residualG/policy.npz agents/policies/residual_velocity.npz
