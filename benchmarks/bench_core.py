@@ -11,7 +11,8 @@ Prints one table:
 (d) numpy-batched ``plant_rhs`` + ``rk4_step`` over (B x vehicles, 6) arrays, as another reference.
 
 Targets (issue "Foundation"): (a) under 1 s wall for the 60 s run; (b) at least 1/3 of the bare
-rate. Both ceilings are printed: the compiled loop (c) and the numpy batched step (d).
+rate. Three ceilings are printed: the compiled loop with each vehicle's state in registers (c), the
+same compiled dynamics in the closed loop's integrator layout (c'), and the numpy batched step (d).
 
 Usage: ``python benchmarks/bench_core.py [--envs 1024] [--seconds 10] [--record-dt 0.1]``
 """
@@ -31,6 +32,7 @@ from auvform_env._jit import HAVE_NUMBA, kernel  # noqa: E402
 from auvform_env.dynamics import body_accel, kinematics, plant_rhs, rk4_step  # noqa: E402
 from auvform_env.params import VehicleParams  # noqa: E402
 from auvform_env.scenarios import get_scenario  # noqa: E402
+from auvform_env.world import vehicle_rates  # noqa: E402
 from baselines.closed_loop import DEFAULT_H, simulate, simulate_batch  # noqa: E402
 
 
@@ -61,6 +63,46 @@ def bare_rk4(states, forces, c, h, n_steps):
             v += w * (dv1 + 2.0 * dv2 + 2.0 * dv3 + dv4)
             r += w * (dr1 + 2.0 * dr2 + 2.0 * dr3 + dr4)
         states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4], states[i, 5] = x, y, p, u, v, r
+
+
+@kernel
+def bare_rk4_layout(y0, forces, c_a, h, n_steps):
+    """The closed loop's integrator with the controllers removed: same flat per-env state, stage arrays
+    and vehicle loop (world.vehicle_rates under constant forces), for y0 (B, 6 V) and forces (B, V, 3)."""
+    nb, ns = y0.shape
+    nv = ns // 6
+    c = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
+    fd = (0.0, 0.0, 0.0)
+    cur = (0.0, 0.0)
+    k1 = np.empty(ns)
+    k2 = np.empty(ns)
+    k3 = np.empty(ns)
+    k4 = np.empty(ns)
+    yt = np.empty(ns)
+    y = np.empty(ns)
+    for b in range(nb):
+        for i in range(ns):
+            y[i] = y0[b, i]
+        for _ in range(n_steps):
+            for stage in range(4):
+                src = y
+                if stage > 0:
+                    w = 0.5 * h if stage < 3 else h
+                    prev = k1 if stage == 1 else (k2 if stage == 2 else k3)
+                    for i in range(ns):
+                        yt[i] = y[i] + w * prev[i]
+                    src = yt
+                dst = k1 if stage == 0 else (k2 if stage == 1 else (k3 if stage == 2 else k4))
+                for j in range(nv):
+                    o = 6 * j
+                    dst[o], dst[o + 1], dst[o + 2], dst[o + 3], dst[o + 4], dst[o + 5] = vehicle_rates(
+                        src[o + 2], src[o + 3], src[o + 4], src[o + 5], forces[b, j, 0], forces[b, j, 1],
+                        forces[b, j, 2], fd, c, cur,
+                    )  # fmt: skip
+            for i in range(ns):
+                y[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        for i in range(ns):
+            y0[b, i] = y[i]
 
 
 def best_of(fn, repeats=3):
@@ -134,6 +176,22 @@ def main(argv=None):
             f"{wall_c:.3f} s wall",
             f"{vs_c:.3g}",
             f"(b)/(c) = {ratio:.2f}; target >= 0.33: " + ("PASS" if ratio >= 1 / 3 else "FAIL"),
+        )
+    )
+
+    # (c') the same bare dynamics in the closed loop's integrator layout
+    yl = np.zeros((B, 6 * n_veh))
+    yl[:, 3::6] = 1.0
+    fl = forces.reshape(B, n_veh, 3).copy()
+    bare_rk4_layout(yl[:2].copy(), fl[:2], c, h, 2)  # compile
+    wall_l = best_of(lambda: bare_rk4_layout(yl.copy(), fl, c, h, steps_b), repeats=2)
+    vs_l = B * n_veh * steps_b / wall_l
+    rows.append(
+        (
+            "(c') bare Eq. 2 RK4, closed-loop layout",
+            f"{wall_l:.3f} s wall",
+            f"{vs_l:.3g}",
+            f"(b)/(c') = {vs_b / vs_l:.2f}; target >= 0.33: " + ("PASS" if vs_b / vs_l >= 1 / 3 else "FAIL"),
         )
     )
 
