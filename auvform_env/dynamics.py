@@ -37,8 +37,8 @@ def body_accel(u, v, r, fu, fv, tr, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
 
 
 def wrap_angle(a):
-    """Wrap to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    """Wrap to (-pi, pi]: a + 2 pi floor((pi - a) / (2 pi)) = pi - mod(pi - a, 2 pi) (floor is cheaper)."""
+    return a + 2.0 * np.pi * np.floor((np.pi - a) / (2.0 * np.pi))
 
 
 jit_wrap_angle = jitable(wrap_angle)

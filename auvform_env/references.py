@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._jit import jitable
+from .dynamics import jit_wrap_angle
 
 # Columns of a reference table, shape (..., 7).
 REF_FIELDS = ("x_d", "y_d", "phi_d", "u_d", "r_d", "u_d_dot", "r_d_dot")
@@ -101,9 +102,7 @@ def radial_reference(t, R0, A, Omega, c, omega, b):
     r_d = (a_r * b_i - a_i * b_r) / u2
     du_d = (a_r * b_r + a_i * b_i) / u_d
     dr_d = (a_r * c_i - a_i * c_r) / u2 - 2.0 * r_d * du_d / u_d
-    phi = th + np.arctan2(a_i, a_r)
-    phi_d = np.pi - np.mod(np.pi - phi, 2.0 * np.pi)
-    return R * np.cos(th), R * np.sin(th), phi_d, u_d, r_d, du_d, dr_d
+    return R * np.cos(th), R * np.sin(th), jit_wrap_angle(th + np.arctan2(a_i, a_r)), u_d, r_d, du_d, dr_d
 
 
 @dataclass(frozen=True)
