@@ -8,14 +8,36 @@ integration kernels. So the numpy path and the compiled path run the very same s
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pathlib
+
+
+def _source_hash() -> str:
+    """Hash of every source file the kernels are compiled from (auvform_env and baselines)."""
+    root = pathlib.Path(__file__).resolve().parent.parent
+    h = hashlib.sha1()
+    for pkg in ("auvform_env", "baselines"):
+        for f in sorted((root / pkg).glob("*.py")):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
 
 try:  # numba is a core dependency, but keep the maths importable without it
+    from numba import config as _numba_config
     from numba import get_num_threads, prange
     from numba import njit as _njit
     from numba.extending import register_jitable as _register_jitable
 
     HAVE_NUMBA = os.environ.get("AUVFORM_DISABLE_NUMBA", "0") != "1"
+    # numba's on-disk cache is keyed by the file that defines a kernel, not by the jitable functions it
+    # inlines from other modules: an edit to, say, dynamics.py would leave the cached closed-loop kernel
+    # stale. One cache directory per hash of all kernel sources makes every edit a fresh compile.
+    _base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache")), "auvform", "numba"
+    )
+    _numba_config.CACHE_DIR = os.path.join(_base, _source_hash())
 except ImportError:  # pragma: no cover - exercised only on machines without numba
     HAVE_NUMBA = False
     prange = range
