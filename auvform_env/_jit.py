@@ -38,10 +38,6 @@ try:  # numba is a core dependency, but keep the maths importable without it
         os.environ.get("XDG_CACHE_HOME", os.path.join(os.path.expanduser("~"), ".cache")), "auvform", "numba"
     )
     _numba_config.CACHE_DIR = os.path.join(_base, _source_hash())
-    # numba's OpenMP layer shares libgomp with torch, whose set_num_threads(1) (advised for SB3 here)
-    # then silently serialises our parallel kernels; the workqueue layer has no such coupling.
-    if "NUMBA_THREADING_LAYER" not in os.environ:
-        _numba_config.THREADING_LAYER = "workqueue"
 except ImportError:  # pragma: no cover - exercised only on machines without numba
     HAVE_NUMBA = False
     prange = range
