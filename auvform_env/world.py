@@ -13,6 +13,8 @@ inline them without reference-counting or view construction in the inner loop.
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 
 from ._jit import jitable, kernel, parallel_kernel, prange
@@ -235,5 +237,14 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
                 y[b, i] = yb[i]
 
 
+def _renamed(fn, name):
+    """The same function under another name: numba's disk cache is keyed by the qualified name, and the
+    serial and parallel compilations of one function would otherwise overwrite each other's entry."""
+    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__ = name
+    g.__doc__ = fn.__doc__
+    return g
+
+
 advance = kernel(_advance)
-advance_parallel = parallel_kernel(_advance)
+advance_parallel = parallel_kernel(_renamed(_advance, "_advance_parallel"))
