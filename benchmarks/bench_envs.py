@@ -207,8 +207,7 @@ def main(argv=None):
     b1_ours, b1_vmas = compare([lambda: ours_batch(B, 5, substeps=1), lambda: vmas_batch(B, 6)], sec, rep)
     rows.append(("    (info) substeps=1, 1 thread", "agent-steps/s", "N=5, 1 RK4 step/0.02 s", b1_ours,
                  "VMAS simple_spread N=6", b1_vmas))  # fmt: skip
-    # (c) on every core. numba's default OpenMP layer shares libgomp with torch, so torch's thread count
-    # must be raised too, or torch.set_num_threads(1) silently serialises our parallel kernel.
+    # (c) on every core
     numba.set_num_threads(cores)
     torch.set_num_threads(cores)
 
