@@ -41,3 +41,46 @@ def test_core_imports_without_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("ok")
+
+
+def test_serial_and_parallel_kernels_have_distinct_cache_entries():
+    """numba keys its disk cache by qualified name: one shared name made the parallel build run serially."""
+    from auvform_env import world
+
+    names = {world.advance.py_func.__qualname__, world.advance_parallel.py_func.__qualname__}
+    assert len(names) == 2
+
+
+def test_parallel_advance_equals_serial_advance():
+    import numpy as np
+
+    from auvform_env.batch import EnvConfig, FormationBatch, RandomSpec
+    from auvform_env.world import advance, advance_parallel
+
+    b = FormationBatch(EnvConfig(scenario="random", random=RandomSpec(n_followers=3)), 96)
+    b.reset(seed=5)
+    a = np.random.default_rng(0).uniform(-3, 3, (96, 3, 3))
+    outs = []
+    for fn, chunks in ((advance, 1), (advance_parallel, 2), (advance_parallel, 7)):
+        y = b.y.copy()
+        fn(y, b.t, b.path_params, b._reference_table(), a, b.mode, b._gains, b._rmap, b._c_nom, b.pwin, b.dwin,
+           b.cur, b._fmax, b._vmax, b.h, 4, b.aux.copy(), b._ok.copy(), chunks)  # fmt: skip
+        outs.append(y)
+    assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
+
+
+def test_kernel_cache_dir_follows_the_sources(tmp_path):
+    """Editing any kernel source changes the cache directory (no stale cross-module kernels)."""
+    import shutil
+
+    from auvform_env import _jit
+
+    for pkg in ("auvform_env", "baselines"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    code = "import sys; sys.path.insert(0, sys.argv[1]); from auvform_env import _jit; print(_jit._source_hash())"
+    before = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True).stdout
+    assert before.strip() == _jit._source_hash()
+    with open(tmp_path / "auvform_env" / "dynamics.py", "a") as fh:
+        fh.write("\n# edited\n")
+    after = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True).stdout
+    assert after.strip() and after != before
