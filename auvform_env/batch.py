@@ -259,7 +259,7 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
 
 @kernel
 def observe(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite):
-    """Observation table of the module docstring for B x N followers, clipped to [lo, hi].
+    """Observation table of the module docstring (e_i of Eq. 24, corrected) for B x N followers, clipped to [lo, hi].
 
     Also |e_xy| per follower and the minimum separation of any two vehicles per env;
     finite[b] is False when env b's state produced a non-finite value (obs[b] is then left as

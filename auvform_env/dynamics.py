@@ -13,6 +13,8 @@ import numpy as np
 
 from ._jit import jitable
 
+BLOWUP = 1e6  # |state| beyond this (m, rad, m/s) counts as numerical blow-up
+
 
 @jitable
 def kinematics(phi, u, v, r):
@@ -56,6 +58,24 @@ def plant_rhs(state, tau, c, current=(0.0, 0.0)):
     xd, yd, pd = kinematics(phi, u, v, r)
     du, dv, dr = body_accel(u, v, r, tau[0], tau[1], tau[2], *c)
     return np.stack([xd + current[0], yd + current[1], pd, du, dv, dr], axis=-1)
+
+
+@jitable
+def rk4_point(out, y, w, k):
+    """out = y + w k: the state at which an RK4 stage is evaluated (compiled drivers)."""
+    for i in range(y.shape[0]):
+        out[i] = y[i] + w * k[i]
+
+
+@jitable
+def rk4_update(y, k1, k2, k3, k4, h, bound):
+    """y += h/6 (k1 + 2 k2 + 2 k3 + k4) in place; False if a component leaves |y| < bound (or is NaN)."""
+    ok = True
+    for i in range(y.shape[0]):
+        y[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        if not (abs(y[i]) < bound):
+            ok = False
+    return ok
 
 
 def rk4_step(f, t, y, dt):

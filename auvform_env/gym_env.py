@@ -63,7 +63,6 @@ class AUVFormationEnv(RenderMixin, gym.Env):
         return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
 
 
-
 class AUVFormationVectorEnv(VectorEnv):
     """B single-follower environments stepped by one batched call (next-step autoreset)."""
 

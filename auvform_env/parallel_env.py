@@ -87,7 +87,6 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
             self.render()
         return observations, rewards, terminations, truncations, infos
 
-
     def state(self):
         return self.batch.y[0].astype(np.float32)
 

@@ -26,7 +26,7 @@ from .control import (
     tracking_error_rate,
     velocity_loop,
 )
-from .dynamics import body_accel, kinematics
+from .dynamics import BLOWUP, body_accel, kinematics, rk4_point, rk4_update
 from .references import radial_reference
 
 N_AUX = 10  # per vehicle: V_c (3), F (3), error (3), Lyapunov value (1)
@@ -218,19 +218,13 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
                 zoh_rhs(tk, yb, k1, aux, ref0, u_in, b, mode, gains, rmap, c_nom, c0, fd0, cur, fmax, vmax)
                 if k == 0:
                     aux_out[b] = aux
-                for i in range(ns):
-                    yt[i] = yb[i] + 0.5 * h * k1[i]
+                rk4_point(yt, yb, 0.5 * h, k1)
                 zoh_rhs(th, yt, k2, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
-                for i in range(ns):
-                    yt[i] = yb[i] + 0.5 * h * k2[i]
+                rk4_point(yt, yb, 0.5 * h, k2)
                 zoh_rhs(th, yt, k3, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
-                for i in range(ns):
-                    yt[i] = yb[i] + h * k3[i]
+                rk4_point(yt, yb, h, k3)
                 zoh_rhs(t1, yt, k4, aux, ref1, u_in, b, mode, gains, rmap, c_nom, c1, fd1, cur, fmax, vmax)
-                for i in range(ns):
-                    yb[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-                    if not (abs(yb[i]) < 1e6):
-                        ok[b] = False
+                ok[b] = rk4_update(yb, k1, k2, k3, k4, h, BLOWUP)
                 if not ok[b]:
                     break
             for i in range(ns):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from auvform_env._jit import jitable, kernel
+from auvform_env.dynamics import BLOWUP, rk4_point, rk4_update
 from auvform_env.formation import (
     formation_error,
     formation_error_rate,
@@ -129,22 +130,14 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
             ref1 = (r1[0], r1[1], r1[2], r1[3], r1[4], r1[5], r1[6])
             ch = plant_coefficients(th, c_nom, pwin, b)
             fdh = disturbance_force(th, dwin, b)
-            for i in range(ns):
-                yt[i] = y[i] + 0.5 * h * k1[i]
+            rk4_point(yt, y, 0.5 * h, k1)
             env_rhs(th, yt, k2, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
-            for i in range(ns):
-                yt[i] = y[i] + 0.5 * h * k2[i]
+            rk4_point(yt, y, 0.5 * h, k2)
             env_rhs(th, yt, k3, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
-            for i in range(ns):
-                yt[i] = y[i] + h * k3[i]
+            rk4_point(yt, y, h, k3)
             env_rhs(t1, yt, k4, aux, ref1, slots, b, law, rmap, gains, c_nom, plant_coefficients(t1, c_nom, pwin, b),
                     disturbance_force(t1, dwin, b), cur, fmax, vmax)  # fmt: skip
-            ok = True
-            for i in range(ns):
-                y[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-                if not (abs(y[i]) < 1e6):
-                    ok = False
-            if not ok:
+            if not rk4_update(y, k1, k2, k3, k4, h, BLOWUP):
                 div_t[b] = t1
                 break
 
