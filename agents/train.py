@@ -194,7 +194,6 @@ def _vec_env_wrapper():
     return VecEnvWrapper
 
 
-
 def make_residual_env(venv, scale: float, env_config, gate_m: float = 0.0):
     """Wrap a raw (unnormalised) VecEnv so that its actions are residuals on the three-input Lyapunov law."""
     from baselines.brains import LyapunovFollower

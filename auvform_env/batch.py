@@ -32,15 +32,15 @@ Section 6 scenario they are O(1) after the first second.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from ._jit import get_num_threads, kernel
-from .dynamics import jit_wrap_angle
-from .formation import formation_error, slot
-from .params import get_limits
+from ._jit import get_num_threads, kernel, parallel_kernel, prange, renamed
+from .formation import formation_error_cs, slot
+from .params import Gains, VehicleParams, get_limits
 from .references import RadialPath
 from .scenarios import SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel, gains_vector
@@ -110,7 +110,7 @@ class EnvConfig:
 
     scenario: object = "F1"
     control_dt: float = 0.02  # largest period at which the baseline stays accurate (README)
-    substeps: int = 4  # RK4 step 5 ms (README: accuracy against finer steps)
+    substeps: int = 2  # RK4 step 10 ms (README: accuracy against finer steps)
     action_mode: str = "velocity"
     action_scale: tuple | None = None
     limits: str | None = None
@@ -207,11 +207,15 @@ def _ring_slots(rng, n, r0, gap):
     return np.array(rho), np.array(bear)
 
 
+def _on_grid(t, grid=0.01):
+    """t rounded to the 10 ms grid of the default RK4 step: a window edge between stage times is
+    integrated to first order only (a step input seen by some stages of a step and not others)."""
+    return round(t / grid) * grid
+
+
 def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
     """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass)."""
-    from .references import get_path
-
-    path = get_path(spec.paths[rng.integers(len(spec.paths))])
+    path, start = _path_and_start(spec.paths[rng.integers(len(spec.paths))])
     n = spec.n_followers
     for _ in range(30):
         rho = rng.uniform(*spec.rho_range, size=n)
@@ -224,100 +228,156 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
         rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], spec.min_slot_gap), spec.min_slot_gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
     slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
-    x0, y0, p0 = (float(v) for v in path.reference(np.array(0.0))[:3])
+    x0, y0, p0 = start
     d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
     lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
     fol = []
     for s in slots:
         ang = s.phibar + (1.0 - s.kappa) * lead[2]
-        for _ in range(100):
+        for _ in range(100):  # plain floats: this runs at every reset of a training batch
             d, a = rng.uniform(*spec.offset_range), rng.uniform(-math.pi, math.pi)
-            c = np.array([lead[0] + s.rho_d * math.cos(ang) + d * math.cos(a),
-                          lead[1] + s.rho_d * math.sin(ang) + d * math.sin(a)])  # fmt: skip
+            cx = lead[0] + s.rho_d * math.cos(ang) + d * math.cos(a)
+            cy = lead[1] + s.rho_d * math.sin(ang) + d * math.sin(a)
             hd = lead[2] + rng.uniform(-0.5, 0.5)
-            p = c - 0.5 * np.array([math.cos(hd), math.sin(hd)])
-            others = [np.array(lead[:2])] + [np.array(f[:2]) for f in fol]
-            if min(np.linalg.norm(p - o) for o in others) > spec.min_slot_gap:
+            px, py = cx - 0.5 * math.cos(hd), cy - 0.5 * math.sin(hd)
+            if min(math.hypot(px - o[0], py - o[1]) for o in (lead, *fol)) > spec.min_slot_gap:
                 break
-        fol.append((float(p[0]), float(p[1]), float(hd), 0.0, 0.0, 0.0))
+        fol.append((px, py, hd, 0.0, 0.0, 0.0))
     dist = ()
     if rng.random() < spec.disturbance_prob:
-        t0 = rng.uniform(0.2, 0.8) * spec.duration
-        dist = (Disturbance(t0, t0 + rng.uniform(1.0, 5.0), tuple(rng.uniform(-1, 1, 3) * spec.disturbance_max)),)
+        t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
+        t1 = _on_grid(t0 + rng.uniform(1.0, 5.0))
+        dist = (Disturbance(t0, t1, tuple(rng.uniform(-1, 1, 3) * spec.disturbance_max)),)
     pch = ()
     if rng.random() < spec.mass_change_prob:
-        t0 = rng.uniform(0.2, 0.8) * spec.duration
+        t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
         f = rng.uniform(*spec.mass_factor_range)
-        pch = (ParamChange(t0, t0 + rng.uniform(2.0, 10.0), (("m11", f), ("m22", f), ("m33", f))),)
+        pch = (ParamChange(t0, _on_grid(t0 + rng.uniform(2.0, 10.0)), (("m11", f), ("m22", f), ("m33", f))),)
     cur_a = rng.uniform(-math.pi, math.pi)
     cur = rng.uniform(0, spec.current_max)
     return Scenario(
         "random", "random formation", path, slots, lead, tuple(fol), duration=spec.duration, disturbances=dist,
         param_changes=pch, current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits,
+        vehicle=_VEHICLE, gains=_GAINS,
     )  # fmt: skip
 
 
-@kernel
-def observe(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite):
+_VEHICLE, _GAINS = VehicleParams(), Gains()  # shared by every random scenario (a reset builds no new ones)
+
+
+@functools.cache
+def _path_and_start(name):
+    """The named path and its reference pose (x_d, y_d, phi_d) at t = 0."""
+    from .references import get_path
+
+    path = get_path(name)
+    return path, tuple(float(v) for v in path.reference(np.array(0.0))[:3])
+
+
+def _observe(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite, envs):
     """Observation table of the module docstring (e_i of Eq. 24, corrected) for B x N followers, clipped to [lo, hi].
 
-    Also |e_xy| per follower and the minimum separation of any two vehicles per env;
-    finite[b] is False when env b's state produced a non-finite value (obs[b] is then left as
-    it was, so an observation never holds NaN).
+    Only the envs listed in ``envs`` are computed. Also |e_xy| per follower and the minimum
+    separation of any two vehicles per env; finite[b] is False when env b's state produced a
+    non-finite value (obs[b] is then left as it was, so an observation never holds NaN).
     """
-    nb, n = slots.shape[0], slots.shape[1]
-    row = np.empty(obs.shape[2])
-    for b in range(nb):
+    n = slots.shape[1]
+    for i in prange(envs.shape[0]):
+        b = envs[i]
         x, yl, phi, u, v, r = y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5]
-        sep = 1e9
-        ok = True
+        sep2 = 1e18
+        ok = np.isfinite(x) & np.isfinite(yl) & np.isfinite(phi) & np.isfinite(u) & np.isfinite(v) & np.isfinite(r)
         for j in range(n):
             o = 6 + 6 * j
-            xi, yi, phii = y[b, o], y[b, o + 1], y[b, o + 2]
-            phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], t[b], phi, r)
-            ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phi, slots[b, j, 0], phi_d, a)
-            psi = jit_wrap_angle(phi - phii)
-            row[0] = ex
-            row[1] = ey
-            row[2] = ephi
-            row[3] = np.sin(psi)
-            row[4] = np.cos(psi)
-            row[5] = y[b, o + 3]
-            row[6] = y[b, o + 4]
-            row[7] = y[b, o + 5]
-            row[8] = u
-            row[9] = v
-            row[10] = r
-            row[11] = slots[b, j, 0]
-            row[12] = np.sin(phi_d)
-            row[13] = np.cos(phi_d)
-            row[14] = dphi_d
-            for k in range(row.shape[0]):
-                if not np.isfinite(row[k]):
-                    ok = False
-            if ok:
-                for k in range(row.shape[0]):
-                    obs[b, j, k] = min(max(row[k], lo[k]), hi[k])
+            ok &= np.isfinite(y[b, o]) & np.isfinite(y[b, o + 1]) & np.isfinite(y[b, o + 2])
+            ok &= np.isfinite(y[b, o + 3]) & np.isfinite(y[b, o + 4]) & np.isfinite(y[b, o + 5])
+        if ok:
+            cphi, sphi = np.cos(phi), np.sin(phi)
+            for j in range(n):
+                o = 6 + 6 * j
+                xi, yi, phii = y[b, o], y[b, o + 1], y[b, o + 2]
+                phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], t[b], phi, r)
+                # four trigonometric calls per follower: the rest are angle-sum products
+                cd, sd, ci, si = np.cos(phi_d), np.sin(phi_d), np.cos(phii), np.sin(phii)
+                ex, ey, ephi = formation_error_cs(x, yl, xi, yi, phii, cd * cphi - sd * sphi, sd * cphi + cd * sphi,
+                                                  ci, si, phi, slots[b, j, 0], a)  # fmt: skip
+                ob = obs[b, j]
+                ob[0], ob[1], ob[2], ob[3], ob[4] = ex, ey, ephi, sphi * ci - cphi * si, cphi * ci + sphi * si
+                ob[5], ob[6], ob[7], ob[8], ob[9], ob[10] = y[b, o + 3], y[b, o + 4], y[b, o + 5], u, v, r
+                ob[11], ob[12], ob[13], ob[14] = slots[b, j, 0], sd, cd, dphi_d
+                for k in range(OBS_DIM):
+                    ob[k] = min(max(ob[k], lo[k]), hi[k])
                 pos_err[b, j] = np.sqrt(ex * ex + ey * ey)
-            sep = min(sep, np.sqrt((xi - x) ** 2 + (yi - yl) ** 2))
-            for k in range(j + 1, n):
-                q = 6 + 6 * k
-                sep = min(sep, np.sqrt((xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2))
+                sep2 = min(sep2, (xi - x) ** 2 + (yi - yl) ** 2)
+                for k in range(j + 1, n):
+                    q = 6 + 6 * k
+                    sep2 = min(sep2, (xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2)
         finite[b] = ok
-        min_sep[b] = sep if sep == sep else 0.0
+        min_sep[b] = np.sqrt(sep2) if ok else 0.0
+
+
+_observe_serial = kernel(_observe)
+_observe_parallel = parallel_kernel(renamed(_observe, "_observe_parallel"))
+
+
+def observe(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite, envs=None):
+    """:func:`_observe` for every env (``envs=None``) or the listed ones; large batches on every numba thread."""
+    if envs is None:
+        envs = np.arange(y.shape[0])
+    fn = _observe_parallel if len(envs) >= PARALLEL_MIN_ENVS and get_num_threads() > 1 else _observe_serial
+    fn(y, t, slots, a, obs, pos_err, min_sep, lo, hi, finite, envs)
 
 
 @kernel
-def score(obs, act, c_phi, c_u, gains, r_pos, r_phi, r_act, u2):
-    """Reward terms per follower: -(e_x^2 + e_y^2), -c_phi e_phi^2, -c_u |a|^2; and U2 (Eq. 30)."""
-    w = gains[9] * gains[8] / (2.0 * gains[7])
+def prepare_actions(a, scale, u_in, clipped):
+    """Actions (B, N, 3) -> physical held inputs u_in = clip(a, -1, 1) * scale, in one pass.
+
+    a is clipped in place; clipped[b, j] is True when any component of a[b, j] was outside
+    [-1, 1]. Returns False (and stops) at the first non-finite component.
+    """
+    for b in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            c = False
+            for k in range(3):
+                x = a[b, j, k]
+                if not np.isfinite(x):
+                    return False
+                if x > 1.0 or x < -1.0:
+                    c = True
+                    x = min(max(x, -1.0), 1.0)
+                    a[b, j, k] = x
+                u_in[b, j, k] = x * scale[k]
+            clipped[b, j] = c
+    return True
+
+
+@kernel
+def outcome(obs, act, pos_err, min_sep, ok, finite, steps, max_steps, c_phi, c_u, w_phi, lost_bound, safety_radius,
+            r_pos, r_phi, r_act, u2, reward, numerical, lost, collision, terminated, truncated, done):  # fmt: skip
+    """Reward terms and episode ends of one step, per env and follower.
+
+    Reward: -(e_x^2 + e_y^2) - c_phi e_phi^2 - c_u |a|^2 (each term returned), -lost_bound^2 on
+    numerical blow-up; U2 = (e_x^2 + e_y^2)/2 + w_phi e_phi^2 (Eq. 30, w_phi = a gamma_3 / (2 gamma_2)).
+    Ends: numerical (blow-up or non-finite state), lost (a follower's |e_xy| > lost_bound),
+    collision (two vehicles closer than safety_radius), truncated at max_steps otherwise.
+    """
     for b in range(obs.shape[0]):
+        num = not (ok[b] and finite[b])
+        far = False
         for j in range(obs.shape[1]):
             ex, ey, ephi = float(obs[b, j, 0]), float(obs[b, j, 1]), float(obs[b, j, 2])
             r_pos[b, j] = -(ex * ex + ey * ey)
             r_phi[b, j] = -c_phi * ephi * ephi
             r_act[b, j] = -c_u * (act[b, j, 0] ** 2 + act[b, j, 1] ** 2 + act[b, j, 2] ** 2)
-            u2[b, j] = 0.5 * (ex * ex + ey * ey) + w * ephi * ephi
+            u2[b, j] = 0.5 * (ex * ex + ey * ey) + w_phi * ephi * ephi
+            reward[b, j] = -(lost_bound * lost_bound) if num else r_pos[b, j] + r_phi[b, j] + r_act[b, j]
+            far = far or pos_err[b, j] > lost_bound
+        numerical[b] = num
+        lost[b] = far and not num
+        collision[b] = min_sep[b] < safety_radius and not num
+        terminated[b] = num or lost[b] or collision[b]
+        truncated[b] = steps[b] >= max_steps[b] and not terminated[b]
+        done[b] = done[b] or terminated[b] or truncated[b]
 
 
 class FormationBatch:
@@ -438,7 +498,7 @@ class FormationBatch:
         self._gains = gains_vector(g, self.config.leader_recovery)
         self._c_nom = s0.vehicle.coefficients()
         observe(self.y, self.t, self.slots, g.a, self.obs, self.pos_err, self.min_sep, OBS_LOW, OBS_HIGH,
-                np.empty(self.num_envs, dtype=bool))  # fmt: skip
+                np.empty(self.num_envs, dtype=bool), idx)  # fmt: skip
 
     def _grow_windows(self, n_p, n_d):
         B = self.num_envs
@@ -466,38 +526,31 @@ class FormationBatch:
             raise ValueError(f"actions must have shape {(self.num_envs, self.n, 3)}, got {a.shape}")
         if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
             raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
-        a = a.astype(float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError("actions must be finite (got NaN or inf)")
         if np.any(self.done):
             raise RuntimeError("step() on an environment whose episode has ended: reset it first")
-        clipped = np.any(np.abs(a) > 1.0, axis=-1)
-        a = np.clip(a, -1.0, 1.0)
+        B, N = self.num_envs, self.n
+        a = a.astype(float)  # a copy: clipped in place below
+        u_in, clipped = np.empty((B, N, 3)), np.empty((B, N), dtype=bool)
+        if not prepare_actions(a, self._scale, u_in, clipped):
+            raise ValueError("actions must be finite (got NaN or inf)")
         # Environments are independent: large batches use every numba thread (identical results).
-        threads = get_num_threads() if self.num_envs >= PARALLEL_MIN_ENVS else 1
+        threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         (advance_parallel if threads > 1 else advance)(
-            self.y, self.t, self.path_params, self._reference_table(), a * self._scale, self.mode, self._gains,
+            self.y, self.t, self.path_params, self._reference_table(), u_in, self.mode, self._gains,
             self._rmap, self._c_nom, self.pwin, self.dwin, self.cur, self._fmax, self._vmax, self.h,
             self.config.substeps, self.aux, self._ok, threads,
         )  # fmt: skip
         self.t += self.config.control_dt
         self.steps += 1
-        finite = np.empty(self.num_envs, dtype=bool)
+        finite = np.empty(B, dtype=bool)
         observe(self.y, self.t, self.slots, self._gains[9], self.obs, self.pos_err, self.min_sep, OBS_LOW, OBS_HIGH,
                 finite)  # fmt: skip
-        numerical = ~(self._ok & finite)
-        c = self.config
-        shape = (self.num_envs, self.n)
-        r_pos, r_phi, r_u, u2 = (np.empty(shape) for _ in range(4))
-        score(self.obs, a, c.c_phi, c.c_u, self._gains, r_pos, r_phi, r_u, u2)
-        reward = r_pos + r_phi + r_u
-        if numerical.any():
-            reward[numerical] = -(c.lost_bound**2)
-        lost = np.any(self.pos_err > c.lost_bound, axis=1) & ~numerical
-        collision = (self.min_sep < c.safety_radius) & ~numerical
-        terminated = lost | collision | numerical
-        truncated = (self.steps >= self.max_steps) & ~terminated
-        self.done |= terminated | truncated
+        c, g = self.config, self._gains
+        r_pos, r_phi, r_u, u2, reward = (np.empty((B, N)) for _ in range(5))
+        numerical, lost, collision, terminated, truncated = (np.empty(B, dtype=bool) for _ in range(5))
+        outcome(self.obs, a, self.pos_err, self.min_sep, self._ok, finite, self.steps, self.max_steps, c.c_phi, c.c_u,
+                g[9] * g[8] / (2.0 * g[7]), c.lost_bound, c.safety_radius, r_pos, r_phi, r_u, u2, reward, numerical,
+                lost, collision, terminated, truncated, self.done)  # fmt: skip
         info = {
             "reward_position": r_pos, "reward_heading": r_phi, "reward_action": r_u, "U2": u2,
             "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),

@@ -57,8 +57,9 @@ def leader_kinematic_law(e1, e2, e3, de1, de2, de3, u_d, r_d, du_d, dr_d, k1, k2
     """
     c3 = np.cos(e3)
     s3 = np.sin(e3)
-    z3 = s3 / c3
-    dz3 = de3 / (c3 * c3)
+    ic3 = 1.0 / c3  # one division, reused (the compiled env is bound by divisions)
+    z3 = s3 * ic3
+    dz3 = de3 * ic3 * ic3
     aud = np.abs(u_d)
     sgn = np.sign(u_d)
     daud = sgn * du_d
@@ -68,10 +69,10 @@ def leader_kinematic_law(e1, e2, e3, de1, de2, de3, u_d, r_d, du_d, dr_d, k1, k2
     om2 = -aud * p2
     dom1 = -daud * p1 - aud * (k1 * de1 + k2 * (de2 * z3 + e2 * dz3))
     dom2 = -daud * p2 - aud * (k2 * de2 - k1 * (de1 * z3 + e1 * dz3))
-    uc = (om1 + u_d) / c3
-    vc = om2 / c3
-    duc = (dom1 + du_d) / c3 + (om1 + u_d) * s3 * de3 / (c3 * c3)
-    dvc = dom2 / c3 + om2 * s3 * de3 / (c3 * c3)
+    uc = (om1 + u_d) * ic3
+    vc = om2 * ic3
+    duc = (dom1 + du_d) * ic3 + (om1 + u_d) * s3 * de3 * ic3 * ic3
+    dvc = dom2 * ic3 + om2 * s3 * de3 * ic3 * ic3
     om3 = -(k2 / k3) * e2 * u_d - aud * z3
     dom3 = -(k2 / k3) * (de2 * u_d + e2 * du_d) - daud * z3 - aud * dz3
     if rmap == 0:

@@ -32,9 +32,11 @@ def body_accel(u, v, r, fu, fv, tr, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
     B = diag(m22/m11, -m11/m22, (m11-m22)/m33), D = -diag(X_u|u|, Y_v|v|, N_r|r|)/M,
     H = M^-1. B conserves the kinetic energy (m11 u^2 + m22 v^2 + m33 r^2)/2; A, D dissipate it.
     """
-    du = (-xu * u + m22 * v * r - xuu * u * np.abs(u) + fu) / m11
-    dv = (-yv * v - m11 * u * r - yvv * v * np.abs(v) + fv) / m22
-    dr = (-nr * r + (m11 - m22) * u * v - nrr * r * np.abs(r) + tr) / m33
+    # times the reciprocal rather than a division: compiled, 1/m is then computed once per vehicle and
+    # stage set instead of in every evaluation (divisions bound the env's throughput otherwise)
+    du = (-xu * u + m22 * v * r - xuu * u * np.abs(u) + fu) * (1.0 / m11)
+    dv = (-yv * v - m11 * u * r - yvv * v * np.abs(v) + fv) * (1.0 / m22)
+    dr = (-nr * r + (m11 - m22) * u * v - nrr * r * np.abs(r) + tr) * (1.0 / m33)
     return du, dv, dr
 
 

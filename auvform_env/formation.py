@@ -61,11 +61,18 @@ def formation_error(x, y, phi, xi, yi, phii, phi_ref, rho_d, phi_d, a):
     (ERRATA row 24). e_phi = phi_ref - phi_i (wrapped), phi_ref being phi_i^d: the leader
     heading (Eq. 19) or the internal heading reference of Eq. 28.
     """
-    dx = x + rho_d * np.cos(phi_d + phi) - xi - a * np.cos(phii)
-    dy = y + rho_d * np.sin(phi_d + phi) - yi - a * np.sin(phii)
-    c = np.cos(phii)
-    s = np.sin(phii)
-    return c * dx + s * dy, -s * dx + c * dy, jit_wrap_angle(phi_ref - phii)
+    return formation_error_cs(
+        x, y, xi, yi, phii, np.cos(phi_d + phi), np.sin(phi_d + phi), np.cos(phii), np.sin(phii), phi_ref, rho_d, a
+    )
+
+
+@jitable
+def formation_error_cs(x, y, xi, yi, phii, c_slot, s_slot, c_i, s_i, phi_ref, rho_d, a):
+    """:func:`formation_error` with its trigonometry supplied: c_slot, s_slot = cos, sin(phi_d + phi)
+    and c_i, s_i = cos, sin(phi_i) (a caller holding the leader's cos/sin gets them by products)."""
+    dx = x + rho_d * c_slot - xi - a * c_i
+    dy = y + rho_d * s_slot - yi - a * s_i
+    return c_i * dx + s_i * dy, -s_i * dx + c_i * dy, jit_wrap_angle(phi_ref - phii)
 
 
 @jitable

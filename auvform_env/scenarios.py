@@ -115,8 +115,7 @@ class Scenario:
             )
         for fname, states in (("leader0", [self.leader0]), ("followers0", self.followers0)):
             for s in states:
-                arr = np.asarray(s, dtype=float)
-                if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+                if len(s) != 6 or not all(isinstance(x, (int, float, np.number)) and math.isfinite(x) for x in s):
                     raise ValueError(
                         f"Scenario.{fname} entries must be 6 finite numbers (x, y, phi, u, v, r), got {s!r}"
                     )

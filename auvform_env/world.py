@@ -13,11 +13,9 @@ inline them without reference-counting or view construction in the inner loop.
 
 from __future__ import annotations
 
-import types
-
 import numpy as np
 
-from ._jit import jitable, kernel, parallel_kernel, prange
+from ._jit import inlined, jitable, kernel, parallel_kernel, prange, renamed
 from .control import (
     leader_kinematic_law,
     leader_recovery_law,
@@ -26,7 +24,7 @@ from .control import (
     tracking_error_rate,
     velocity_loop,
 )
-from .dynamics import BLOWUP, body_accel, kinematics, rk4_point, rk4_update
+from .dynamics import BLOWUP, body_accel, kinematics
 from .references import radial_reference
 
 N_AUX = 10  # per vehicle: V_c (3), F (3), error (3), Lyapunov value (1)
@@ -35,6 +33,11 @@ MODE_VELOCITY, MODE_FORCE = 0, 1
 # heading-recovery threshold on cos e3 (0 = off, the paper's law everywhere).
 RECOVERY_COS = 0.2  # engage below cos e3 = 0.2 (|e3| > 1.37 rad); Section 6 runs peak at 1.25 rad
 RECOVERY_GAIN = 1.0  # 1/s
+# Windows switch the plant discontinuously. An RK4 step must see the inputs of its own interval, so
+# its first and last stages read them 1 ns inside it: a window edge on a step boundary is then
+# integrated exactly (the step before sees none of it, the step after all of it), whatever the
+# rounding of t. An edge strictly inside a step is integrated to first order.
+EDGE_TOL = 1e-9  # s
 
 
 def gains_vector(g, leader_recovery: bool) -> np.ndarray:
@@ -105,14 +108,16 @@ def vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c, cur):
     return xd + cur[0], yd + cur[1], pd, du, dv, dr
 
 
-@jitable
-def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
+@inlined
+def leader_rates(s, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
     """The scripted leader: Eqs. 5, 7, 9-10 (corrected) and 16 with the exact V_c', then Eqs. 1-2.
 
-    ref = (x_d, y_d, phi_d, u_d, r_d, u_d', r_d'). Writes the leader's rates to dy[0:6] and to
-    aux[0] its V_c, F, tracking error (x - x_d, y - y_d, phi - phi_d) and U1 (Eq. 11).
+    ref = (x_d, y_d, phi_d, u_d, r_d, u_d', r_d'). Returns the leader's rates (x', y', phi', u',
+    v', r') followed by what it applied and saw: V_c (3), F (3), and the tracking error
+    (e1, e2, e3) of Eqs. 3-5. s = (x, y, phi, u, v, r). Tuples in and out, so a compiled driver
+    keeps the state in registers.
     """
-    x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
+    x, yl, phi, u, v, r = s[0], s[1], s[2], s[3], s[4], s[5]
     e1, e2, e3 = tracking_error(x, yl, phi, ref[0], ref[1], ref[2])
     de1, de2, de3 = tracking_error_rate(e1, e2, e3, u, v, r, ref[3], ref[4])
     if gains[10] > 0.0 and np.cos(e3) < gains[10]:
@@ -122,8 +127,15 @@ def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
             e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], gains[0], gains[1], gains[2], rmap
         )
     uc, vc, rc, fu, fv, tr = command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c_nom, fmax, vmax)
-    dy[0], dy[1], dy[2], dy[3], dy[4], dy[5] = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
-    aux[0, 0], aux[0, 1], aux[0, 2], aux[0, 3], aux[0, 4], aux[0, 5] = uc, vc, rc, fu, fv, tr
+    xd, yd, pd, du, dv, dr = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
+    return xd, yd, pd, du, dv, dr, uc, vc, rc, fu, fv, tr, e1, e2, e3
+
+
+@jitable
+def leader_record(aux, x, yl, ref, out, gains):
+    """aux[0] = V_c, F, (x - x_d, y - y_d, e3) and U1 (Eq. 11) from a leader_rates result ``out``."""
+    aux[0, 0], aux[0, 1], aux[0, 2], aux[0, 3], aux[0, 4], aux[0, 5] = out[6], out[7], out[8], out[9], out[10], out[11]
+    e1, e2, e3 = out[12], out[13], out[14]
     aux[0, 6] = x - ref[0]
     aux[0, 7] = yl - ref[1]
     aux[0, 8] = e3
@@ -131,31 +143,66 @@ def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
 
 
 @jitable
-def zoh_rhs(t, y, dy, aux, ref, u_in, b, mode, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
-    """One environment (index b of u_in) with followers under zero-order-hold inputs u_in[b] (N, 3).
+def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
+    """:func:`leader_rates` on a flat state: rates to dy[0:6], V_c, F, error and U1 to aux[0]."""
+    out = leader_rates((y[0], y[1], y[2], y[3], y[4], y[5]), ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
+    dy[0], dy[1], dy[2], dy[3], dy[4], dy[5] = out[0], out[1], out[2], out[3], out[4], out[5]
+    leader_record(aux, y[0], y[1], ref, out, gains)
 
-    mode MODE_VELOCITY: u_in are velocity commands, turned into forces by Eq. 16 with
-    V_c' = 0 (the command is constant over the hold); MODE_FORCE: u_in are (F_u, F_v, tau_r),
-    clipped to the force limits. State: leader then (x_i, y_i, phi_i, u_i, v_i, r_i) per follower.
+
+@inlined
+def held_input(u_in, b, j, mode, fmax, vmax):
+    """Follower j's input over the hold: its velocity command saturated once (MODE_VELOCITY; with
+    V_c' = 0 that is exactly Eq. 16's saturation at every instant) or its clipped force (MODE_FORCE)."""
+    lim = vmax if mode == 0 else fmax
+    return (
+        min(max(u_in[b, j, 0], -lim[0]), lim[0]), min(max(u_in[b, j, 1], -lim[1]), lim[1]),
+        min(max(u_in[b, j, 2], -lim[2]), lim[2]),
+    )  # fmt: skip
+
+
+@jitable
+def follower_rates(phi, u, v, r, hold, mode, gains, c_nom, c_pl, fd, cur, fmax):
+    """A follower under a held input: Eq. 16 with V_c' = 0 (MODE_VELOCITY) or the force itself, then Eqs. 1-2.
+
+    Returns the rates (x', y', phi', u', v', r') and the applied force (F_u, F_v, tau_r).
     """
-    leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
-    for j in range(u_in.shape[1]):
-        o = 6 + 6 * j
-        if mode == 0:
-            uc, vc, rc, fu, fv, tr = command_force(
-                y[o + 3], y[o + 4], y[o + 5], u_in[b, j, 0], u_in[b, j, 1], u_in[b, j, 2], 0.0, 0.0, 0.0,
-                gains, c_nom, fmax, vmax,
-            )  # fmt: skip
-        else:
-            uc = vc = rc = np.nan
-            fu = min(max(u_in[b, j, 0], -fmax[0]), fmax[0])
-            fv = min(max(u_in[b, j, 1], -fmax[1]), fmax[1])
-            tr = min(max(u_in[b, j, 2], -fmax[2]), fmax[2])
-        aux[j + 1, 0], aux[j + 1, 1], aux[j + 1, 2] = uc, vc, rc
-        aux[j + 1, 3], aux[j + 1, 4], aux[j + 1, 5] = fu, fv, tr
-        dy[o], dy[o + 1], dy[o + 2], dy[o + 3], dy[o + 4], dy[o + 5] = vehicle_rates(
-            y[o + 2], y[o + 3], y[o + 4], y[o + 5], fu, fv, tr, fd, c_pl, cur
-        )
+    fu, fv, tr = velocity_loop(
+        u, v, r, hold[0], hold[1], hold[2], 0.0, 0.0, 0.0, gains[3], gains[4], gains[5],
+        c_nom[0], c_nom[1], c_nom[2], c_nom[3], c_nom[4], c_nom[5], c_nom[6], c_nom[7], c_nom[8],
+    )  # fmt: skip
+    if mode != 0:  # force mode: the held (already clipped) force; no branch-local names, for numba's inliner
+        fu, fv, tr = hold[0], hold[1], hold[2]
+    fu = min(max(fu, -fmax[0]), fmax[0])
+    fv = min(max(fv, -fmax[1]), fmax[1])
+    tr = min(max(tr, -fmax[2]), fmax[2])
+    xd, yd, pd, du, dv, dr = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
+    return xd, yd, pd, du, dv, dr, fu, fv, tr
+
+
+@inlined
+def rk4_stage(s, k, w):
+    """s + w k for 6-tuples (the point at which an RK4 stage is evaluated)."""
+    return (s[0] + w * k[0], s[1] + w * k[1], s[2] + w * k[2], s[3] + w * k[3], s[4] + w * k[4], s[5] + w * k[5])
+
+
+@inlined
+def rk4_combine(s, k1, k2, k3, k4, h):
+    """s + h/6 (k1 + 2 k2 + 2 k3 + k4) for 6-tuples (the classic RK4 update)."""
+    w = h / 6.0
+    return (
+        s[0] + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]), s[1] + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+        s[2] + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]), s[3] + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+        s[4] + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]), s[5] + w * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
+    )  # fmt: skip
+
+
+@inlined
+def bounded(s, bound):
+    """Every component of the 6-tuple finite and below ``bound`` in magnitude."""
+    # & rather than "and": no short-circuit branches (numba's inliner mishandles their names)
+    return (abs(s[0]) < bound) & (abs(s[1]) < bound) & (abs(s[2]) < bound) & (abs(s[3]) < bound) & (
+        abs(s[4]) < bound) & (abs(s[5]) < bound)  # fmt: skip
 
 
 @jitable
@@ -177,11 +224,17 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
     y (B, 6 + 6N) in place; t (B,) start times; path_params (B, 6) RadialPath parameters (NaN
     rows use ref_table (B, 2 substeps + 1, 7), the reference every h/2 from t); aux_out
     (B, N + 1, 10) receives commands/forces at the start of the period; ok[b] is set False on
-    numerical blow-up (non-finite or |state| > 1e6). Environments are independent: they are
-    split into ``n_chunks`` contiguous chunks, each with its own scratch, run in parallel by
-    :data:`advance_parallel` (results are identical for any chunking).
+    numerical blow-up (non-finite or |state| > 1e6).
+
+    Under a zero-order hold the vehicles are decoupled: the leader's autopilot reads only the
+    path, and a follower's Eq. 16 loop only its own state and held command. Classic RK4 on the
+    coupled state is therefore exactly RK4 on each vehicle on its own, which is how it is done
+    here: one vehicle at a time, its state in registers (scalars and tuples, no array traffic),
+    with the plant coefficients and disturbance at the stage times computed once per env.
+    Environments are independent and split into ``n_chunks`` contiguous chunks, each with its
+    own scratch, run in parallel by :data:`advance_parallel` (results identical for any chunking).
     """
-    nb, ns = y.shape
+    nb = y.shape[0]
     n = u_in.shape[1]
     gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
              gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
@@ -189,56 +242,92 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
     fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
     vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
     size = (nb + n_chunks - 1) // n_chunks
+    nt = 2 * substeps + 1  # stage times t + i h/2
     for chunk in prange(n_chunks):
-        k1 = np.empty(ns)
-        k2 = np.empty(ns)
-        k3 = np.empty(ns)
-        k4 = np.empty(ns)
-        yt = np.empty(ns)
-        yb = np.empty(ns)
-        aux = np.empty((n + 1, N_AUX))
+        refs = np.empty((nt, 7))  # the reference at every stage time
+        # per substep and stage time (start, middle, end; EDGE_TOL inside): plant coefficients (9), disturbance (3)
+        plant = np.empty((substeps, 3, 12))
         for b in range(chunk * size, min(nb, (chunk + 1) * size)):
-            ok[b] = True
+            good = True
             cur = (cur_a[b, 0], cur_a[b, 1])
-            for i in range(ns):
-                yb[i] = y[b, i]
+            for i in range(nt):
+                rq = reference_at(t[b] + i * (0.5 * h), b, i, path_params, ref_table)
+                for q in range(7):
+                    refs[i, q] = rq[q]
             for k in range(substeps):
                 tk = t[b] + k * h
-                th = tk + 0.5 * h
-                t1 = tk + h
-                ref0 = reference_at(tk, b, 2 * k, path_params, ref_table)
-                refh = reference_at(th, b, 2 * k + 1, path_params, ref_table)
-                ref1 = reference_at(t1, b, 2 * k + 2, path_params, ref_table)
-                c0 = plant_coefficients(tk, c_nom, pwin, b)
-                ch = plant_coefficients(th, c_nom, pwin, b)
-                c1 = plant_coefficients(t1, c_nom, pwin, b)
-                fd0 = disturbance_force(tk, dwin, b)
-                fdh = disturbance_force(th, dwin, b)
-                fd1 = disturbance_force(t1, dwin, b)
-                zoh_rhs(tk, yb, k1, aux, ref0, u_in, b, mode, gains, rmap, c_nom, c0, fd0, cur, fmax, vmax)
-                if k == 0:
-                    aux_out[b] = aux
-                rk4_point(yt, yb, 0.5 * h, k1)
-                zoh_rhs(th, yt, k2, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
-                rk4_point(yt, yb, 0.5 * h, k2)
-                zoh_rhs(th, yt, k3, aux, refh, u_in, b, mode, gains, rmap, c_nom, ch, fdh, cur, fmax, vmax)
-                rk4_point(yt, yb, h, k3)
-                zoh_rhs(t1, yt, k4, aux, ref1, u_in, b, mode, gains, rmap, c_nom, c1, fd1, cur, fmax, vmax)
-                ok[b] = rk4_update(yb, k1, k2, k3, k4, h, BLOWUP)
-                if not ok[b]:
+                for q in range(3):
+                    tq = tk + EDGE_TOL if q == 0 else (tk + 0.5 * h if q == 1 else tk + h - EDGE_TOL)
+                    cq = plant_coefficients(tq, c_nom, pwin, b)
+                    fq = disturbance_force(tq, dwin, b)
+                    for i in range(9):
+                        plant[k, q, i] = cq[i]
+                    plant[k, q, 9], plant[k, q, 10], plant[k, q, 11] = fq[0], fq[1], fq[2]
+            # the leader; RK4 stage st is evaluated at s + w k_(st-1), time index 2k + (st + 1) // 2
+            s = (y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5])
+            for k in range(substeps):
+                kp = acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                for st in range(4):
+                    q = (st + 1) // 2  # 0, 1, 1, 2: start, middle, middle, end
+                    o = leader_rates(rk4_stage(s, kp, 0.5 * h * q), _ref(refs, 2 * k + q), gains, rmap, c_nom,
+                                     _coef(plant, k, q), _dist(plant, k, q), cur, fmax, vmax)  # fmt: skip
+                    if k == 0 and st == 0:
+                        leader_record(aux_out[b], s[0], s[1], _ref(refs, 0), o, gains)
+                    kp = (o[0], o[1], o[2], o[3], o[4], o[5])
+                    acc = rk4_stage(acc, kp, 2.0 if st == 1 or st == 2 else 1.0)
+                s = rk4_stage(s, acc, h / 6.0)
+                if not bounded(s, BLOWUP):
+                    good = False
                     break
-            for i in range(ns):
-                y[b, i] = yb[i]
+            y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5] = s
+            # the followers (stages unrolled: the follower RHS is small and this loop is the bulk of the work)
+            for j in range(n):
+                o = 6 + 6 * j
+                hold = held_input(u_in, b, j, mode, fmax, vmax)
+                s = (y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5])
+                for k in range(substeps):
+                    c0, ch, c1 = _coef(plant, k, 0), _coef(plant, k, 1), _coef(plant, k, 2)
+                    f0, fh, f1 = _dist(plant, k, 0), _dist(plant, k, 1), _dist(plant, k, 2)
+                    o1 = follower_rates(s[2], s[3], s[4], s[5], hold, mode, gains, c_nom, c0, f0, cur, fmax)
+                    if k == 0:
+                        if mode == 0:
+                            aux_out[b, j + 1, 0], aux_out[b, j + 1, 1], aux_out[b, j + 1, 2] = hold
+                        else:
+                            aux_out[b, j + 1, 0] = aux_out[b, j + 1, 1] = aux_out[b, j + 1, 2] = np.nan
+                        aux_out[b, j + 1, 3], aux_out[b, j + 1, 4], aux_out[b, j + 1, 5] = o1[6], o1[7], o1[8]
+                    k1 = (o1[0], o1[1], o1[2], o1[3], o1[4], o1[5])
+                    q = rk4_stage(s, k1, 0.5 * h)
+                    o2 = follower_rates(q[2], q[3], q[4], q[5], hold, mode, gains, c_nom, ch, fh, cur, fmax)
+                    k2 = (o2[0], o2[1], o2[2], o2[3], o2[4], o2[5])
+                    q = rk4_stage(s, k2, 0.5 * h)
+                    o3 = follower_rates(q[2], q[3], q[4], q[5], hold, mode, gains, c_nom, ch, fh, cur, fmax)
+                    k3 = (o3[0], o3[1], o3[2], o3[3], o3[4], o3[5])
+                    q = rk4_stage(s, k3, h)
+                    o4 = follower_rates(q[2], q[3], q[4], q[5], hold, mode, gains, c_nom, c1, f1, cur, fmax)
+                    k4 = (o4[0], o4[1], o4[2], o4[3], o4[4], o4[5])
+                    s = rk4_combine(s, k1, k2, k3, k4, h)
+                    if not bounded(s, BLOWUP):
+                        good = False
+                        break
+                y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5] = s
+            ok[b] = good
 
 
-def _renamed(fn, name):
-    """The same function under another name: numba's disk cache is keyed by the qualified name, and the
-    serial and parallel compilations of one function would otherwise overwrite each other's entry."""
-    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
-    g.__qualname__ = name
-    g.__doc__ = fn.__doc__
-    return g
+@inlined
+def _ref(refs, i):
+    return refs[i, 0], refs[i, 1], refs[i, 2], refs[i, 3], refs[i, 4], refs[i, 5], refs[i, 6]
+
+
+@inlined
+def _coef(plant, k, q):
+    p = plant[k, q]
+    return p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]
+
+
+@inlined
+def _dist(plant, k, q):
+    return plant[k, q, 9], plant[k, q, 10], plant[k, q, 11]
 
 
 advance = kernel(_advance)
-advance_parallel = parallel_kernel(_renamed(_advance, "_advance_parallel"))
+advance_parallel = parallel_kernel(renamed(_advance, "_advance_parallel"))

@@ -26,6 +26,7 @@ from auvform_env.formation import (
     slot,
 )
 from auvform_env.world import (
+    EDGE_TOL,
     N_AUX,
     command_force,
     disturbance_force,
@@ -113,8 +114,10 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
             t = t0 + k * h
             r0 = ref[p, 2 * k]
             ref0 = (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6])
-            env_rhs(t, y, k1, aux, ref0, slots, b, law, rmap, gains, c_nom, plant_coefficients(t, c_nom, pwin, b),
-                    disturbance_force(t, dwin, b), cur, fmax, vmax)  # fmt: skip
+            # window inputs read EDGE_TOL inside the step, as in the env (world.EDGE_TOL)
+            env_rhs(t, y, k1, aux, ref0, slots, b, law, rmap, gains, c_nom,
+                    plant_coefficients(t + EDGE_TOL, c_nom, pwin, b), disturbance_force(t + EDGE_TOL, dwin, b), cur,
+                    fmax, vmax)  # fmt: skip
             if k % rec_every == 0:
                 for i in range(ns):
                     Y[b, rec, i] = y[i]
@@ -135,8 +138,9 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
             rk4_point(yt, y, 0.5 * h, k2)
             env_rhs(th, yt, k3, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
             rk4_point(yt, y, h, k3)
-            env_rhs(t1, yt, k4, aux, ref1, slots, b, law, rmap, gains, c_nom, plant_coefficients(t1, c_nom, pwin, b),
-                    disturbance_force(t1, dwin, b), cur, fmax, vmax)  # fmt: skip
+            env_rhs(t1, yt, k4, aux, ref1, slots, b, law, rmap, gains, c_nom,
+                    plant_coefficients(t1 - EDGE_TOL, c_nom, pwin, b), disturbance_force(t1 - EDGE_TOL, dwin, b), cur,
+                    fmax, vmax)  # fmt: skip
             if not rk4_update(y, k1, k2, k3, k4, h, BLOWUP):
                 div_t[b] = t1
                 break
