@@ -213,17 +213,63 @@ def _on_grid(t, grid=0.01):
     return round(t / grid) * grid
 
 
+SLOT_TRIES, PLACE_TRIES = 30, 100  # candidate slot layouts; candidate start poses per follower
+
+
+@kernel
+def _first_layout(rho, bear, gap):
+    """Index of the first candidate layout (rows of rho, bear) whose slots keep ``gap`` from each other
+    and from the leader, or -1."""
+    g2 = gap * gap
+    n = rho.shape[1]
+    x, y = np.empty(n), np.empty(n)
+    for k in range(rho.shape[0]):
+        ok = True
+        for i in range(n):
+            x[i], y[i] = rho[k, i] * np.cos(bear[k, i]), rho[k, i] * np.sin(bear[k, i])
+            ok = ok and rho[k, i] >= gap
+            for j in range(i):
+                ok = ok and (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 >= g2
+            if not ok:
+                break
+        if ok:
+            return k
+    return -1
+
+
+@kernel
+def _place_followers(lead, slot_x, slot_y, tries, gap, out):
+    """Start poses out[j] = (x, y, phi): follower j's control point at its slot plus the offset of its
+    first candidate (distance, direction, heading) whose reference point keeps ``gap`` from the leader
+    and the followers placed before it (the last candidate if none does)."""
+    for j in range(tries.shape[0]):
+        for t in range(tries.shape[1]):
+            d, a, hd = tries[j, t, 0], tries[j, t, 1], tries[j, t, 2]
+            px = slot_x[j] + d * np.cos(a) - 0.5 * np.cos(hd)
+            py = slot_y[j] + d * np.sin(a) - 0.5 * np.sin(hd)
+            ok = np.hypot(px - lead[0], py - lead[1]) > gap
+            for i in range(j):
+                ok = ok and np.hypot(px - out[i, 0], py - out[i, 1]) > gap
+            if ok or t == tries.shape[1] - 1:
+                out[j, 0], out[j, 1], out[j, 2] = px, py, hd
+                break
+
+
 def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
-    """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass)."""
+    """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass).
+
+    Slots: the first of SLOT_TRIES uniform layouts (rho in rho_range, any bearing) that keeps
+    min_slot_gap, else rings (_ring_slots). Followers start a uniform offset_range distance from
+    their slots (first of PLACE_TRIES candidates clear of the vehicles already placed), headed
+    within 0.5 rad of the leader. Candidates are drawn in bulk: a reset costs tens of microseconds.
+    """
     path, start = _path_and_start(spec.paths[rng.integers(len(spec.paths))])
     n = spec.n_followers
-    for _ in range(30):
-        rho = rng.uniform(*spec.rho_range, size=n)
-        bear = rng.uniform(-math.pi, math.pi, size=n)
-        pts = np.stack([rho * np.cos(bear), rho * np.sin(bear)], -1)
-        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
-        if gaps.min() >= spec.min_slot_gap and rho.min() >= spec.min_slot_gap:
-            break
+    rho = rng.uniform(*spec.rho_range, size=(SLOT_TRIES, n))
+    bear = rng.uniform(-math.pi, math.pi, size=(SLOT_TRIES, n))
+    k = _first_layout(rho, bear, float(spec.min_slot_gap))
+    if k >= 0:
+        rho, bear = rho[k], bear[k]
     else:
         rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], spec.min_slot_gap), spec.min_slot_gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
@@ -231,18 +277,14 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     x0, y0, p0 = start
     d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
     lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
-    fol = []
-    for s in slots:
-        ang = s.phibar + (1.0 - s.kappa) * lead[2]
-        for _ in range(100):  # plain floats: this runs at every reset of a training batch
-            d, a = rng.uniform(*spec.offset_range), rng.uniform(-math.pi, math.pi)
-            cx = lead[0] + s.rho_d * math.cos(ang) + d * math.cos(a)
-            cy = lead[1] + s.rho_d * math.sin(ang) + d * math.sin(a)
-            hd = lead[2] + rng.uniform(-0.5, 0.5)
-            px, py = cx - 0.5 * math.cos(hd), cy - 0.5 * math.sin(hd)
-            if min(math.hypot(px - o[0], py - o[1]) for o in (lead, *fol)) > spec.min_slot_gap:
-                break
-        fol.append((px, py, hd, 0.0, 0.0, 0.0))
+    ang = bear + (1.0 - kappa) * lead[2]
+    lo, hi = spec.offset_range
+    u = rng.random((n, PLACE_TRIES, 3))
+    tries = np.stack([lo + (hi - lo) * u[..., 0], math.pi * (2.0 * u[..., 1] - 1.0), lead[2] + u[..., 2] - 0.5], -1)
+    poses = np.empty((n, 3))
+    _place_followers(np.array(lead[:2]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), tries,
+                     float(spec.min_slot_gap), poses)  # fmt: skip
+    fol = [(float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0) for p in poses]
     dist = ()
     if rng.random() < spec.disturbance_prob:
         t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)

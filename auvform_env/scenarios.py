@@ -114,11 +114,14 @@ class Scenario:
                 f"Scenario.followers0 must hold one state per slot ({len(self.slots)}), got {len(self.followers0)}"
             )
         for fname, states in (("leader0", [self.leader0]), ("followers0", self.followers0)):
-            for s in states:
-                if len(s) != 6 or not all(isinstance(x, (int, float, np.number)) and math.isfinite(x) for x in s):
-                    raise ValueError(
-                        f"Scenario.{fname} entries must be 6 finite numbers (x, y, phi, u, v, r), got {s!r}"
-                    )
+            try:
+                arr = np.asarray(states, dtype=float)
+            except (TypeError, ValueError):
+                arr = None
+            if arr is None or arr.shape != (len(states), 6) or not np.isfinite(arr).all():
+                bad = next((s for s in states if np.shape(s) != (6,) or not np.all(np.isfinite(np.asarray(s, float)))),
+                           states)  # fmt: skip
+                raise ValueError(f"Scenario.{fname} entries must be 6 finite numbers (x, y, phi, u, v, r), got {bad!r}")
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ValueError(f"Scenario.duration must be > 0 (s), got {self.duration!r}")
         if self.limits not in LIMITS:

@@ -13,11 +13,12 @@ Prints in one run:
     N in (1, 4, 16).
 
 agent-steps = envs x agents x steps; an env-step advances one environment by one control
-period (ours: 0.02 s = 4 RK4 substeps of every vehicle; MPE/VMAS: one physics step of 0.1 s).
+period (ours: 0.02 s = 2 RK4 substeps of every vehicle; MPE/VMAS: one physics step of 0.1 s).
 Every number is the best of ``--repeats`` timed windows of ``--seconds`` each, after warm-up; the
 two sides of a comparison are timed in alternation, so a varying machine load hits both.
-The headline rows pin both sides to one thread (numba.set_num_threads(1), torch.set_num_threads(1));
-a second row gives both sides every core (our batches of >= 64 envs run in numba threads).
+(b) is printed three ways: one thread each side (numba.set_num_threads(1), torch.set_num_threads(1));
+the issue's setting, torch limited to one thread and ours as shipped (batches of >= 64 envs run on
+every numba thread); and every core each side (VMAS on CPU does not gain from a second thread).
 
 Usage: ``python benchmarks/bench_envs.py [--seconds 1.5] [--repeats 2] [--quick]``
 (needs the ``bench`` extra: ``pip install mpe2 vmas``).
@@ -194,19 +195,23 @@ def main(argv=None):
     cores = os.cpu_count() or 1
     numba.set_num_threads(1)
     b_ours, b_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"(b) batched B={B}, 1 thread", "agent-steps/s", "random family, N=5", b_ours,
+    rows.append((f"(b) batched B={B}, 1 thread each", "agent-steps/s", "random family, N=5", b_ours,
                  "VMAS simple_spread N=6", b_vmas))  # fmt: skip
+    # the setting: torch limited to one thread, ours as shipped (numba threads for B >= 64)
     numba.set_num_threads(cores)
+    bt_ours, bt_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append((f"    ours {cores} threads, torch 1", "agent-steps/s", "random family, N=5", bt_ours,
+                 "VMAS simple_spread N=6", bt_vmas))  # fmt: skip
     torch.set_num_threads(cores)
     b2_ours, b2_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"    B={B}, {cores} threads each", "agent-steps/s", "random family, N=5", b2_ours,
+    rows.append((f"    {cores} threads each", "agent-steps/s", "random family, N=5", b2_ours,
                  "VMAS simple_spread N=6", b2_vmas))  # fmt: skip
     torch.set_num_threads(1)
     numba.set_num_threads(1)
-    # context, not a target: the same physics work per step as VMAS's single integration step
-    b1_ours, b1_vmas = compare([lambda: ours_batch(B, 5, substeps=1), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append(("    (info) substeps=1, 1 thread", "agent-steps/s", "N=5, 1 RK4 step/0.02 s", b1_ours,
-                 "VMAS simple_spread N=6", b1_vmas))  # fmt: skip
+    # context, not a target: twice the integration work per step (the previous default, h = 5 ms)
+    b4_ours, b4_vmas = compare([lambda: ours_batch(B, 5, substeps=4), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append(("    (info) substeps=4, 1 thread", "agent-steps/s", "N=5, 4 RK4 steps/0.02 s", b4_ours,
+                 "VMAS simple_spread N=6", b4_vmas))  # fmt: skip
     # (c) on every core
     numba.set_num_threads(cores)
     torch.set_num_threads(cores)
@@ -219,10 +224,11 @@ def main(argv=None):
     for name, unit, what, ours, ref_name, ref in rows:
         print(line.format(name, unit, what, fmt(ours), ref_name, fmt(ref), f"{ours / ref:.1f}x"))
     print(
-        "ours per env-step: 4 RK4 substeps (16 RHS evaluations) of every vehicle, leader autopilot and Eq. 16 "
+        "ours per env-step: 2 RK4 substeps (8 RHS evaluations) of every vehicle, leader autopilot and Eq. 16 "
         "loops included; MPE2/VMAS: one integration step of point masses."
     )
-    targets = ((a_ours / a_mpe, 5.0, "(a) vs MPE2"), (b_ours / b_vmas, 3.0, "(b) vs VMAS"))
+    targets = ((a_ours / a_mpe, 5.0, "(a) vs MPE2"), (bt_ours / bt_vmas, 3.0, "(b) vs VMAS, torch 1 thread"),
+               (b2_ours / b2_vmas, 3.0, "(b) all cores each"), (b_ours / b_vmas, 3.0, "(b) 1 thread each"))  # fmt: skip
     print("targets: " + "; ".join(f"{n} {r:.1f}x {'>=' if r >= t else '<'} {t:g}x" for r, t, n in targets))
 
     Bs = (1, 16, 256, 1024, 4096) if args.quick else (1, 16, 256, 1024, 4096, 16384)

@@ -140,7 +140,8 @@ def test_pickle_round_trip_batch():
     batch.reset(seed=3)
     rng = np.random.default_rng(0)
     for _ in range(50):
-        batch.step(rng.uniform(-1, 1, (6, 4, 3)))
+        _, _, te, tr, _ = batch.step(rng.uniform(-1, 1, (6, 4, 3)))
+        batch.reset_envs(te | tr)
     clone = pickle.loads(pickle.dumps(batch))
     acts = rng.uniform(-1, 1, (300, 6, 4, 3))
     for k in range(300):
