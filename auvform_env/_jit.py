@@ -56,7 +56,7 @@ except ImportError:  # pragma: no cover - exercised only on machines without num
 def jitable(fn):
     """Mark a pure scalar-component function as callable from compiled kernels too."""
     if HAVE_NUMBA:
-        return _register_jitable(inline="always")(fn)
+        return _register_jitable(fn)
     return fn
 
 

@@ -92,10 +92,12 @@ class EnvConfig:
     """Options of every auvform environment (unknown options raise ``ValueError``).
 
     scenario: a registered name (``auvform scenarios``), ``"random"`` or a Scenario object.
-    control_dt: policy period (s), zero-order hold. substeps: RK4 steps per period. With Table II's
-        gains the three-input baseline keeps its steady error under 1e-3 m up to 0.02 s and degrades
-        beyond (0.03 s: 1.3e-2 m; 0.04 s: no settling), as a sampled gain of 70 1/s predicts; 0.02 s
-        is the default.
+    control_dt: policy period (s), zero-order hold. With Table II's gains the three-input baseline
+        keeps its steady error under 1e-3 m up to 0.02 s and degrades beyond (0.03 s: 1.3e-2 m;
+        0.04 s: no settling), as a sampled gain of 70 1/s predicts; 0.02 s is the default.
+    substeps: RK4 steps per period. The default 2 (h = 10 ms) is within 8e-5 m of a 40x finer step
+        on the fastest transient (F2-2's far start, no limits; 5e-6 m on F1), converging as h^4;
+        under saturation the clipping kinks make every step size first order (~1e-3 m).
     action_mode: ``"velocity"`` (u, v, r commands into Eq. 16) or ``"force"`` (F_u, F_v, tau_r).
     action_scale: physical value of action +-1, per axis; default from the realistic limits.
     limits: ``"none"`` or ``"realistic"``; None keeps the scenario's own.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jitable
+from ._jit import inlined
 from .dynamics import body_accel, jit_wrap_angle
 
 # Eq. 10 yaw-rate maps (see leader_kinematic_law).
@@ -17,7 +17,7 @@ RMAP_EXACT, RMAP_PRINTED, RMAP_ROBUST = 0, 1, 2
 RMAPS = {"exact": RMAP_EXACT, "printed": RMAP_PRINTED, "robust": RMAP_ROBUST}
 
 
-@jitable
+@inlined
 def tracking_error(x, y, phi, x_d, y_d, phi_d):
     """Eqs. 3-5: e = T(phi_d) (q - q_d), with e3 wrapped to (-pi, pi]."""
     c = np.cos(phi_d)
@@ -28,7 +28,7 @@ def tracking_error(x, y, phi, x_d, y_d, phi_d):
     return c * dx + s * dy, -s * dx + c * dy, e3
 
 
-@jitable
+@inlined
 def tracking_error_rate(e1, e2, e3, u, v, r, u_d, r_d):
     """Eq. 7 with v_d = 0 (phi_d is the path tangent, so the reference has no sway)."""
     c3 = np.cos(e3)
@@ -36,7 +36,7 @@ def tracking_error_rate(e1, e2, e3, u, v, r, u_d, r_d):
     return r_d * e2 + u * c3 - v * s3 - u_d, -r_d * e1 + u * s3 + v * c3, r - r_d
 
 
-@jitable
+@inlined
 def leader_kinematic_law(e1, e2, e3, de1, de2, de3, u_d, r_d, du_d, dr_d, k1, k2, k3, rmap):
     """Eqs. 8-10 (corrected): the leader's velocity command V_c and its exact time derivative.
 
@@ -89,7 +89,7 @@ def leader_kinematic_law(e1, e2, e3, de1, de2, de3, u_d, r_d, du_d, dr_d, k1, k2
     return uc, vc, rc, duc, dvc, drc
 
 
-@jitable
+@inlined
 def leader_recovery_law(e3, de3, r_d, dr_d, k):
     """Heading recovery of the world's leader (not in the paper): stop and turn towards phi_d.
 
@@ -108,7 +108,7 @@ def leader_lyapunov(e1, e2, e3, k):
     return 0.5 * (k[0] * e1**2 + k[1] * e2**2 + k[2] * np.tan(e3) ** 2)
 
 
-@jitable
+@inlined
 def velocity_loop(u, v, r, uc, vc, rc, duc, dvc, drc, K1, K2, K3, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
     """Eq. 16: F = H^-1 (V_c' - gamma + K (V_c - V)), gamma the unforced part of Eq. 2.
 
@@ -124,7 +124,7 @@ def velocity_loop(u, v, r, uc, vc, rc, duc, dvc, drc, K1, K2, K3, m11, m22, m33,
     )
 
 
-@jitable
+@inlined
 def saturate(x, dx, limit):
     """Clip a command to +-limit; its derivative is zero while it is clipped."""
     if x > limit:

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import jitable
+from ._jit import inlined, jitable
 
 BLOWUP = 1e6  # |state| beyond this (m, rad, m/s) counts as numerical blow-up
 
 
-@jitable
+@inlined
 def kinematics(phi, u, v, r):
     """Eq. 1: earth-frame pose rates (x_dot, y_dot, phi_dot) from body velocities."""
     c = np.cos(phi)
@@ -24,7 +24,7 @@ def kinematics(phi, u, v, r):
     return u * c - v * s, u * s + v * c, r
 
 
-@jitable
+@inlined
 def body_accel(u, v, r, fu, fv, tr, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
     """Eq. 2: nu_dot = A nu + B (vr, ur, uv) + D (u|u|, v|v|, r|r|) + H tau.
 
@@ -45,7 +45,7 @@ def wrap_angle(a):
     return a + 2.0 * np.pi * np.floor((np.pi - a) / (2.0 * np.pi))
 
 
-jit_wrap_angle = jitable(wrap_angle)
+jit_wrap_angle = inlined(wrap_angle)
 
 
 def plant_rhs(state, tau, c, current=(0.0, 0.0)):

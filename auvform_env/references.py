@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import jitable
+from ._jit import inlined
 from .dynamics import jit_wrap_angle
 
 # Columns of a reference table, shape (..., 7).
@@ -73,7 +73,7 @@ def radial_derivatives(t, R0, A, Omega, c, omega, b):
     )
 
 
-@jitable
+@inlined
 def radial_reference(t, R0, A, Omega, c, omega, b):
     """Section 4.1 reference of the radial path, in closed form (real arithmetic, broadcasts).
 

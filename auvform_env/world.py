@@ -45,7 +45,7 @@ def gains_vector(g, leader_recovery: bool) -> np.ndarray:
     return np.array([*g.k, *g.K, *g.gamma, g.a, RECOVERY_COS if leader_recovery else 0.0], dtype=float)
 
 
-@jitable
+@inlined
 def plant_coefficients(t, c, pwin, b):
     """Plant Eq. 2 coefficients of env b at t: nominal ``c`` (9-tuple) times the active windows' factors.
 
@@ -67,7 +67,7 @@ def plant_coefficients(t, c, pwin, b):
     return (c[0] * f0, c[1] * f1, c[2] * f2, c[3] * f3, c[4] * f4, c[5] * f5, c[6] * f6, c[7] * f7, c[8] * f8)
 
 
-@jitable
+@inlined
 def disturbance_force(t, dwin, b):
     """Sum of env b's active disturbance windows, rows (t0, t1, F_u, F_v, tau_r) (N, N, N m)."""
     fu = fv = tr = 0.0
@@ -79,7 +79,7 @@ def disturbance_force(t, dwin, b):
     return fu, fv, tr
 
 
-@jitable
+@inlined
 def command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c, fmax, vmax):
     """Eq. 16 for a velocity command: saturate V_c (its rate is zero while clipped), then F.
 
@@ -98,7 +98,7 @@ def command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c, fmax, vmax):
     )  # fmt: skip
 
 
-@jitable
+@inlined
 def vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c, cur):
     """Eqs. 1-2 of one vehicle with input F plus disturbance fd: (x', y', phi', u', v', r')."""
     du, dv, dr = body_accel(
@@ -161,7 +161,7 @@ def held_input(u_in, b, j, mode, fmax, vmax):
     )  # fmt: skip
 
 
-@jitable
+@inlined
 def follower_rates(phi, u, v, r, hold, mode, gains, c_nom, c_pl, fd, cur, fmax):
     """A follower under a held input: Eq. 16 with V_c' = 0 (MODE_VELOCITY) or the force itself, then Eqs. 1-2.
 
@@ -205,7 +205,7 @@ def bounded(s, bound):
         abs(s[4]) < bound) & (abs(s[5]) < bound)  # fmt: skip
 
 
-@jitable
+@inlined
 def reference_at(t, b, k, path_params, ref_table):
     """Reference of env b at t: analytic for a radial path, else row k of its precomputed table."""
     if path_params[b, 0] == path_params[b, 0]:  # not NaN: a RadialPath
