@@ -24,7 +24,7 @@ from .control import (
     tracking_error_rate,
     velocity_loop,
 )
-from .dynamics import BLOWUP, body_accel, kinematics
+from .dynamics import BLOWUP, body_accel, bounded, kinematics, rk4_combine, rk4_stage
 from .references import radial_reference
 
 N_AUX = 10  # per vehicle: V_c (3), F (3), error (3), Lyapunov value (1)
@@ -178,31 +178,6 @@ def follower_rates(phi, u, v, r, hold, mode, gains, c_nom, c_pl, fd, cur, fmax):
     tr = min(max(tr, -fmax[2]), fmax[2])
     xd, yd, pd, du, dv, dr = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
     return xd, yd, pd, du, dv, dr, fu, fv, tr
-
-
-@inlined
-def rk4_stage(s, k, w):
-    """s + w k for 6-tuples (the point at which an RK4 stage is evaluated)."""
-    return (s[0] + w * k[0], s[1] + w * k[1], s[2] + w * k[2], s[3] + w * k[3], s[4] + w * k[4], s[5] + w * k[5])
-
-
-@inlined
-def rk4_combine(s, k1, k2, k3, k4, h):
-    """s + h/6 (k1 + 2 k2 + 2 k3 + k4) for 6-tuples (the classic RK4 update)."""
-    w = h / 6.0
-    return (
-        s[0] + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]), s[1] + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
-        s[2] + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]), s[3] + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
-        s[4] + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]), s[5] + w * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
-    )  # fmt: skip
-
-
-@inlined
-def bounded(s, bound):
-    """Every component of the 6-tuple finite and below ``bound`` in magnitude."""
-    # & rather than "and": no short-circuit branches (numba's inliner mishandles their names)
-    return (abs(s[0]) < bound) & (abs(s[1]) < bound) & (abs(s[2]) < bound) & (abs(s[3]) < bound) & (
-        abs(s[4]) < bound) & (abs(s[5]) < bound)  # fmt: skip
 
 
 @inlined
