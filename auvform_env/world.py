@@ -45,6 +45,16 @@ def gains_vector(g, leader_recovery: bool) -> np.ndarray:
     return np.array([*g.k, *g.K, *g.gamma, g.a, RECOVERY_COS if leader_recovery else 0.0], dtype=float)
 
 
+@jitable  # not inlined: numba's parfor analysis trips on an inlined tuple of tuples in prange kernels
+def kernel_params(gains_a, c_a, fmax_a, vmax_a):
+    """The kernels' parameter arrays as tuples (registers, no array views in the inner loops): the gains
+    vector (11), the nominal Eq. 2 coefficients (9), the force and the command limits (3 each)."""
+    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
+             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
+    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
+    return gains, c_nom, (fmax_a[0], fmax_a[1], fmax_a[2]), (vmax_a[0], vmax_a[1], vmax_a[2])
+
+
 @inlined
 def plant_coefficients(t, c, pwin, b):
     """Plant Eq. 2 coefficients of env b at t: nominal ``c`` (9-tuple) times the active windows' factors.
@@ -211,11 +221,7 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
     """
     nb = y.shape[0]
     n = u_in.shape[1]
-    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
-    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
-    fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
-    vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
+    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
     size = (nb + n_chunks - 1) // n_chunks
     nt = 2 * substeps + 1  # stage times t + i h/2
     for chunk in prange(n_chunks):

@@ -31,6 +31,7 @@ from auvform_env.world import (
     command_force,
     disturbance_force,
     gains_vector,
+    kernel_params,
     leader_rhs,
     plant_coefficients,
     vehicle_rates,
@@ -91,11 +92,7 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
     """
     nb, ns = y0.shape
     n = slots.shape[1]
-    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
-    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
-    fmax = (fmax_a[0], fmax_a[1], fmax_a[2])
-    vmax = (vmax_a[0], vmax_a[1], vmax_a[2])
+    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
     k1 = np.empty(ns)
     k2 = np.empty(ns)
     k3 = np.empty(ns)
@@ -149,15 +146,12 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
 @kernel
 def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a):
     """:func:`env_rhs` of env 0 at (t, y), compiled, for scipy's solve_ivp."""
-    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
-    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
+    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
     ref = (ref_a[0], ref_a[1], ref_a[2], ref_a[3], ref_a[4], ref_a[5], ref_a[6])
     dy = np.empty_like(y)
     aux = np.empty((slots.shape[1] + 1, N_AUX))
     env_rhs(t, y, dy, aux, ref, slots, 0, law, rmap, gains, c_nom, plant_coefficients(t, c_nom, pwin, 0),
-            disturbance_force(t, dwin, 0), (cur_a[0, 0], cur_a[0, 1]), (fmax_a[0], fmax_a[1], fmax_a[2]),
-            (vmax_a[0], vmax_a[1], vmax_a[2]))  # fmt: skip
+            disturbance_force(t, dwin, 0), (cur_a[0, 0], cur_a[0, 1]), fmax, vmax)  # fmt: skip
     return dy
 
 
