@@ -3,7 +3,8 @@
 :func:`auvform_env.world.advance` integrates each vehicle on its own with its state in
 registers (exact for RK4 because the held-input system is decoupled). The oracle here is the
 textbook form: :func:`auvform_env.dynamics.rk4_step` on the whole flat state, with the same
-equations run as plain Python.
+equations run as plain Python. Also: the default step's convergence, and the geometry and windows of
+the random family's draws.
 """
 
 from __future__ import annotations
@@ -136,3 +137,55 @@ def test_default_substeps_converge_to_fine_steps(scenario):
         err[sub] = np.hypot(d[..., 0::6], d[..., 1::6]).max()
     assert err[EnvConfig().substeps] < 2e-4
     assert err[1] / err[2] > 12 and err[2] / err[4] > 12
+
+
+# ----------------------------------------------------------------------------- the random family's draws
+def _slot_points(s):
+    return np.array([[sl.rho_d * np.cos(sl.phibar), sl.rho_d * np.sin(sl.phibar)] for sl in s.slots])
+
+
+@pytest.mark.parametrize("n", [1, 3, 6, 16])
+def test_random_family_geometry(n):
+    """Slots keep min_slot_gap from each other and the leader; followers start offset_range from their
+    slots, clear of the vehicles placed before them; the leader within leader_offset_range of the path."""
+    from auvform_env.batch import RandomSpec, random_scenario
+
+    spec = RandomSpec(n_followers=n)
+    for seed in range(40):
+        s = random_scenario(np.random.default_rng(seed), spec)
+        pts = _slot_points(s)
+        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
+        assert gaps.min() >= spec.min_slot_gap - 1e-9 and np.hypot(*pts.T).min() >= spec.min_slot_gap - 1e-9
+        assert s.path.name in spec.paths
+        lx, ly, lphi = s.leader0[:3]
+        x0, y0, p0 = s.path.reference(np.array(0.0))[:3]
+        assert np.hypot(lx - x0, ly - y0) <= spec.leader_offset_range[1] + 1e-9 and abs(lphi - p0) <= 0.3
+        placed = [np.array([lx, ly])]
+        for sl, f in zip(s.slots, s.followers0):
+            ang = sl.phibar + (1.0 - sl.kappa) * lphi
+            cx, cy = f[0] + 0.5 * np.cos(f[2]), f[1] + 0.5 * np.sin(f[2])  # control point C_i
+            d = np.hypot(cx - lx - sl.rho_d * np.cos(ang), cy - ly - sl.rho_d * np.sin(ang))
+            assert spec.offset_range[0] - 1e-9 <= d <= spec.offset_range[1] + 1e-9
+            assert abs(f[2] - lphi) <= 0.5 and f[3:] == (0.0, 0.0, 0.0)
+            if n <= 6:  # dense teams may exhaust the candidates; then the last one is used
+                assert min(np.hypot(*(np.array(f[:2]) - p)) for p in placed) > spec.min_slot_gap
+            placed.append(np.array(f[:2]))
+
+
+def test_random_family_windows_on_grid_and_options_honoured():
+    from auvform_env.batch import RandomSpec, random_scenario
+
+    spec = RandomSpec(disturbance_prob=1.0, mass_change_prob=1.0, paths=("circle",), current_max=0.1)
+    for seed in range(30):
+        s = random_scenario(np.random.default_rng(seed), spec)
+        for w in (*s.disturbances, *s.param_changes):
+            for t in (w.t0, w.t1):
+                assert abs(t / 0.01 - round(t / 0.01)) < 1e-6  # on the 10 ms grid
+            assert 0.2 * spec.duration - 0.01 <= w.t0 <= 0.8 * spec.duration + 0.01 and w.t1 > w.t0
+        assert len(s.disturbances) == 1 and len(s.param_changes) == 1 and s.path.name == "circle"
+        assert np.hypot(*s.current) <= 0.1
+    none = RandomSpec(disturbance_prob=0.0, mass_change_prob=0.0, current_max=0.0)
+    s = random_scenario(np.random.default_rng(0), none)
+    assert s.disturbances == () and s.param_changes == () and s.current == (0.0, 0.0)
+    a, b = (random_scenario(np.random.default_rng(7), spec) for _ in range(2))
+    assert a == b  # a seed fixes the scenario
