@@ -68,8 +68,11 @@ def formation_error(x, y, phi, xi, yi, phii, phi_ref, rho_d, phi_d, a):
 
 @jitable
 def formation_error_cs(x, y, xi, yi, phii, c_slot, s_slot, c_i, s_i, phi_ref, rho_d, a):
-    """:func:`formation_error` with its trigonometry supplied: c_slot, s_slot = cos, sin(phi_d + phi)
-    and c_i, s_i = cos, sin(phi_i) (a caller holding the leader's cos/sin gets them by products)."""
+    """Eq. 24 (corrected, see :func:`formation_error`) with its trigonometry supplied.
+
+    c_slot, s_slot = cos, sin(phi_d + phi) and c_i, s_i = cos, sin(phi_i): a caller holding the
+    leader's cos/sin gets the first pair by angle-sum products instead of two more trig calls.
+    """
     dx = x + rho_d * c_slot - xi - a * c_i
     dy = y + rho_d * s_slot - yi - a * s_i
     return c_i * dx + s_i * dy, -s_i * dx + c_i * dy, jit_wrap_angle(phi_ref - phii)
