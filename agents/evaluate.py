@@ -19,27 +19,24 @@ different, paired episodes. The ``random`` scenario draws its whole scenario fro
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import os
+import re
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from auvform_env.metrics import trajectory_metrics
 
+from .results import ROW_FIELDS, read_rows, write_rows  # noqa: F401 - re-exported: the formats live in results
+from .usage import ArgumentParser, UserError, run_cli
+
 CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "residual")
 POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
 SHIPPED = {"ppo": "ppo_{mode}.npz", "residual": "residual_{mode}.npz"}
-ROW_FIELDS = (
-    "controller", "scenario", "seed", "limits", "action_mode", "init_noise", "duration_s", "steps",
-    "return", "return_per_follower", "settling_time_s", "steady_rms_m", "steady_rms_mean_m",
-    "steady_rms_heading_rad", "peak_force_u", "peak_force_v", "peak_force_r", "rms_force_u", "rms_force_v",
-    "rms_force_r", "control_effort", "min_separation_m", "collision", "formation_lost", "numerical_error",
-    "terminated_early", "wall_s",
-)  # fmt: skip
 
 
 def make_controller(name: str, config, policy_dir: str | None = None):
@@ -60,16 +57,119 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         if not os.path.exists(path):
             raise FileNotFoundError(f"no shipped policy for {name!r}: {path} (train one with python -m agents.train)")
         return NumpyPolicy.load(path, name=name)
-    raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS} or NAME=FILE.npz")
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz")
+
+
+LIMIT_CHOICES = ("none", "realistic")
+PERTURB_HEADING = 0.2  # rad: a seed turns every follower's start heading by up to this
 
 
 def parse_spec(spec: str, default_limits: str):
     """'F1' -> ('F1', default_limits); 'F1@none' -> ('F1', 'none'): a scenario under given limits."""
     name, _, lim = spec.partition("@")
     lim = lim or default_limits
-    if lim not in ("none", "realistic"):
+    if lim not in LIMIT_CHOICES:
         raise ValueError(f"limits in scenario spec {spec!r} must be 'none' or 'realistic', got {lim!r}")
     return name, lim
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One resolved ``--scenarios`` entry: its row label, its limits and what to run.
+
+    ``kind`` is ``"random"`` (the training family, drawn from the seed), ``"random-n"`` (``n``
+    followers, unseen layouts) or ``"scenario"`` (``scenario`` holds the Scenario object).
+    """
+
+    label: str
+    limits: str
+    kind: str
+    scenario: object = None
+    n: int = 0
+
+
+def _allowed_scenarios() -> str:
+    from auvform_env.scenarios import SCENARIOS
+
+    return ", ".join([*SCENARIOS, "random", "random-N"]) + " (optionally NAME@none / NAME@realistic), or a .toml file"
+
+
+def _is_path(spec: str) -> bool:
+    head = spec.rpartition("@")[0] if spec.rpartition("@")[2] in LIMIT_CHOICES else spec
+    return head.endswith(".toml") or os.sep in head or os.path.isfile(spec)
+
+
+def _load_file(path: str):
+    """A Scenario from a ``.toml`` file, through :mod:`auvform_env.scenario_io` when this version has it."""
+    import importlib
+
+    try:
+        load = getattr(importlib.import_module("auvform_env.scenario_io"), "load_scenario", None)
+    except ImportError:
+        load = None
+    if load is None:
+        raise ValueError(f"scenario file {path!r}: this version of auvform_env cannot read scenario files")
+    if not os.path.isfile(path):
+        raise ValueError(f"scenario file {path!r}: no such file")
+    try:
+        return load(path)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"scenario file {path!r}: {msg}") from exc
+
+
+def resolve_spec(spec, default_limits: str = "realistic") -> ScenarioSpec:
+    """A scenario spec -> :class:`ScenarioSpec`; ``ValueError`` naming the allowed specs if unknown.
+
+    Specs: registered names (``F1``), ``random``, ``random-N``, each optionally ``@none`` /
+    ``@realistic``; Scenario objects (label ``scenario.name``); paths to ``.toml`` scenario
+    files (label: the file stem; ``PATH@LIMITS`` allowed). Without ``@LIMITS`` a scenario runs
+    under ``default_limits`` (the evaluation's ``limits``), whatever its own.
+    """
+    from auvform_env.scenarios import SCENARIOS, Scenario
+
+    if isinstance(spec, ScenarioSpec):
+        return spec
+    if default_limits not in LIMIT_CHOICES:
+        raise ValueError(f"limits must be 'none' or 'realistic', got {default_limits!r}")
+    if isinstance(spec, Scenario):
+        return ScenarioSpec(spec.name, default_limits, "scenario", spec)
+    if isinstance(spec, os.PathLike):
+        spec = os.fspath(spec)
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"a scenario must be a name, a Scenario or a .toml path, got {spec!r}; "
+                         f"allowed: {_allowed_scenarios()}")  # fmt: skip
+    if _is_path(spec):
+        path, lim = spec, default_limits
+        if not os.path.isfile(spec) and spec.rpartition("@")[2] in LIMIT_CHOICES:
+            path, _, lim = spec.rpartition("@")
+        stem = os.path.splitext(os.path.basename(path))[0]
+        label = stem if lim == default_limits and path == spec else f"{stem}@{lim}"
+        return ScenarioSpec(label, lim, "scenario", _load_file(path))
+    name, lim = parse_spec(spec, default_limits)
+    if name == "random":
+        return ScenarioSpec(spec, lim, "random")
+    if name.startswith("random-"):
+        tail = name.split("-", 1)[1]
+        if not (tail.isdigit() and int(tail) >= 1):
+            raise ValueError(f"unknown scenario {spec!r}: random-N needs a follower count N >= 1")
+        return ScenarioSpec(spec, lim, "random-n", n=int(tail))
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {spec!r}; allowed: {_allowed_scenarios()}")
+    return ScenarioSpec(spec, lim, "scenario", SCENARIOS[name])
+
+
+def resolve_specs(specs, default_limits: str = "realistic") -> list[ScenarioSpec]:
+    """:func:`resolve_spec` of every entry, all before any episode runs; labels must be distinct."""
+    out = [resolve_spec(s, default_limits) for s in specs]
+    if not out:
+        raise ValueError("no scenarios given")
+    seen = set()
+    for s in out:
+        if s.label in seen:
+            raise ValueError(f"scenario label {s.label!r} given twice (rows and episode files would collide)")
+        seen.add(s.label)
+    return out
 
 
 def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: float | None = None):
@@ -86,34 +186,82 @@ def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: f
     return random_scenario(rng, spec, limits).with_options(name=f"random-{n_followers}")
 
 
-def episode_scenario(name: str, seed: int, limits: str, init_noise: float = 0.0, duration: float | None = None):
-    """The Scenario object (or 'random') of one episode; see the module docstring for seeds.
+def training_random_scenario(seed: int, limits: str, duration: float | None = None):
+    """``random``: the concrete scenario the env draws for ``reset(seed=seed)`` (the training family)."""
+    from auvform_env.batch import EnvConfig, FormationBatch
 
-    ``name`` may carry its limits as ``NAME@none`` / ``NAME@realistic`` (overriding ``limits``).
+    batch = FormationBatch(EnvConfig(scenario="random", limits=limits, duration=duration), 1)
+    batch.reset(seed=int(seed))
+    return batch.scenarios[0]
+
+
+def perturb_start(scenario, seed: int, radius: float, heading: float = PERTURB_HEADING):
+    """Every follower's start moved uniformly within a disk of ``radius`` (m), heading +-``heading`` (rad).
+
+    ``auvform_env.scenarios.perturb_start`` when this version has it; else the same draws here:
+    ``SeedSequence([seed, 0xA11F])``, per follower r = radius sqrt(U), angle U(-pi, pi), heading U(-h, h).
     """
-    from auvform_env.scenarios import get_scenario
+    from auvform_env import scenarios
 
-    name, limits = parse_spec(name, limits)
-    if name == "random":
-        return "random"
-    if name.startswith("random-"):
-        return unseen_random_scenario(int(name.split("-", 1)[1]), seed, limits, duration)
-    s = get_scenario(name)
+    fn = getattr(scenarios, "perturb_start", None)
+    if fn is not None:
+        return fn(scenario, seed, radius, heading=heading)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA11F]))
+    fol = []
+    for f in scenario.followers0:
+        r, a = radius * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+        fol.append((f[0] + r * math.cos(a), f[1] + r * math.sin(a), f[2] + rng.uniform(-heading, heading), *f[3:]))
+    return scenario.with_options(followers0=tuple(fol))
+
+
+def episode_scenario(spec, seed: int, limits: str, init_noise: float = 0.0, duration: float | None = None):
+    """The concrete Scenario of one episode (see the module docstring for seeds).
+
+    ``spec``: anything :func:`resolve_spec` takes (``NAME@none`` / ``NAME@realistic`` overrides ``limits``).
+    """
+    sp = resolve_spec(spec, limits)
+    if sp.kind == "random":
+        s = training_random_scenario(seed, sp.limits, duration)
+    elif sp.kind == "random-n":
+        s = unseen_random_scenario(sp.n, seed, sp.limits, duration)
+    else:
+        s = sp.scenario
     if init_noise > 0:
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA11F]))
-        fol = []
-        for f in s.followers0:
-            r, a = init_noise * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
-            fol.append((f[0] + r * math.cos(a), f[1] + r * math.sin(a), f[2] + rng.uniform(-0.2, 0.2), *f[3:]))
-        s = s.with_options(followers0=tuple(fol))
+        s = perturb_start(s, seed, init_noise)
     if duration is not None:
         s = s.with_options(duration=float(duration))
-    return s.with_options(limits=limits)
+    return s.with_options(limits=sp.limits)
+
+
+def true_errors(batch, b: int = 0) -> np.ndarray:
+    """(N, 3) float64 Eq. 24 errors (e_x, e_y, e_phi) of env ``b``'s followers, from the true state.
+
+    ``batch.errors`` when the batch keeps them; else computed here from ``batch.y`` (unclipped,
+    never from the observation).
+    """
+    errors = getattr(batch, "errors", None)
+    if errors is not None:
+        return np.array(errors[b], dtype=float)
+    from auvform_env.formation import formation_error, slot
+
+    y = np.asarray(batch.y[b], dtype=float)
+    x, yl, phi, r = y[0], y[1], y[2], y[5]
+    fol = y[6:].reshape(-1, 6)
+    rho_d, phibar, kappa, omega_s = np.asarray(batch.slots[b], dtype=float).T
+    phi_d, _ = slot(phibar, kappa, omega_s, float(batch.t[b]), phi, r)
+    a = float(batch.scenarios[b].gains.a)
+    ex, ey, ephi = formation_error(x, yl, phi, fol[:, 0], fol[:, 1], fol[:, 2], phi, rho_d, phi_d, a)
+    return np.stack([ex, ey, ephi], axis=-1).astype(float)
 
 
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
                 duration: float | None = None, name: str | None = None):  # fmt: skip
-    """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict)."""
+    """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
+
+    The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
+    forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
+    controller and are never read back.
+    """
     from auvform_env.formation import formation_lyapunov
     from auvform_env.parallel_env import parallel_env
     from auvform_env.trajectory import Trajectory
@@ -127,6 +275,8 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     batch = env.batch
     agents = list(env.possible_agents)
     N = len(agents)
+    gains = batch.scenarios[0].gains
+    a_geom = float(gains.a)
     ts, poses, vels, cmds, forces, errs, lyap, refs = [], [], [], [], [], [], [], []
     ret = np.zeros(N)
     flags = {"collision": False, "formation_lost": False, "numerical_error": False}
@@ -134,11 +284,10 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     steps = 0
     path = batch.scenarios[0].path
     while env.agents:
-        o = np.stack([obs[a] for a in agents])
-        act = np.asarray(controller.act(o), dtype=np.float32).reshape(N, 3)
+        act = np.asarray(controller.act(np.stack([obs[a] for a in agents])), dtype=np.float32).reshape(N, 3)
         y0 = batch.y[0].copy()
         t0 = float(batch.t[0])
-        e_f = o[:, :3].astype(float)
+        e_f = true_errors(batch, 0)
         obs, rew, term, trunc, info = env.step({a: act[i] for i, a in enumerate(agents)})
         aux = batch.aux[0]
         ts.append(t0)
@@ -153,7 +302,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         errs.append(err)
         ly = np.empty(N + 1)
         ly[0] = aux[0, 9]
-        ly[1:] = formation_lyapunov(e_f[:, 0], e_f[:, 1], e_f[:, 2], batch._gains[6:9], batch._gains[9])
+        ly[1:] = formation_lyapunov(e_f[:, 0], e_f[:, 1], e_f[:, 2], gains.gamma, a_geom)
         lyap.append(ly)
         refs.append(path.reference(np.array(t0)))
         ret += [rew[a] for a in agents]
@@ -161,7 +310,6 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
             flags[k] |= any(info[a][k] for a in agents)
         truncated = all(trunc.values())
         steps += 1
-    a_geom = float(batch._gains[9])
     traj = Trajectory(
         scenario=batch.scenarios[0].name if not isinstance(scenario, str) else scenario,
         controller=name or getattr(controller, "name", type(controller).__name__),
@@ -211,47 +359,81 @@ def score_trajectory(traj, episode: dict) -> dict:
     return row
 
 
+def build_controllers(controllers, config, policy_dir: str | None = None):
+    """[(label, brain)] and {label: spec} for names / ``NAME=FILE.npz`` / brain objects; all loaded up front."""
+    brains, specs = [], {}
+    for c in controllers:
+        if isinstance(c, str):
+            label = c.split("=", 1)[0]
+            if not label:
+                raise ValueError(f"controller {c!r} needs a name: NAME=FILE.npz")
+            if "=" in c and not os.path.isfile(c.split("=", 1)[1]):
+                raise ValueError(f"controller {c!r}: no such policy file {c.split('=', 1)[1]!r}")
+            brains.append((label, make_controller(c, config, policy_dir)))
+            specs[label] = c
+        else:
+            brains.append((getattr(c, "name", type(c).__name__), c))
+    if not brains:
+        raise ValueError(f"no controllers given; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz")
+    labels = [b[0] for b in brains]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise ValueError(f"controller label(s) {', '.join(dup)} given twice")
+    return brains, specs
+
+
 def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: str | None = None,
              action_mode: str = "velocity", init_noise: float = 0.0, duration: float | None = None,
              policy_dir: str | None = None, keep_trajectories: bool = False, progress=None):  # fmt: skip
-    """Run every controller on every (scenario, seed); return per-episode rows (and write ``episodes.csv``).
+    """Run every controller on every (scenario, seed); return per-episode rows.
 
     ``controllers``: names (see :func:`make_controller`) or brain objects with ``name``/``act``/``reset``.
+    ``scenarios``: specs of :func:`resolve_spec` (names, ``NAME@LIMITS``, ``random``, ``random-N``,
+    Scenario objects, ``.toml`` paths); every one is resolved, and every controller loaded, before
+    the first episode runs. With ``out_dir``: ``episodes.csv``, ``eval_meta.json`` and one
+    ``episodes/*.npz`` per episode (:mod:`agents.results`), all :mod:`agents.report` reads.
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
     """
     from auvform_env.batch import EnvConfig
 
+    from .results import episode_path, save_episode
+
+    if not (isinstance(init_noise, (int, float)) and math.isfinite(init_noise) and init_noise >= 0):
+        raise ValueError(f"init_noise must be a finite number >= 0 (m), got {init_noise!r}")
+    if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a finite number > 0 (s), got {duration!r}")
+    seeds = [int(s) for s in seeds]
+    if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct integers >= 0, got {seeds}")
+    specs_ = resolve_specs(scenarios, limits)
     cfg = EnvConfig(limits=limits, action_mode=action_mode)
-    brains, specs = [], {}
-    for c in controllers:
-        if isinstance(c, str):
-            brains.append((c.split("=", 1)[0], make_controller(c, cfg, policy_dir)))
-            specs[c.split("=", 1)[0]] = c
-        else:
-            brains.append((getattr(c, "name", type(c).__name__), c))
+    brains, specs = build_controllers(controllers, cfg, policy_dir)
     rows, trajs = [], {}
-    for sc in scenarios:
+    for sp in specs_:
         for seed in seeds:
-            scen = episode_scenario(sc, seed, limits, init_noise, duration)
-            lim = parse_spec(sc, limits)[1]
+            scen = episode_scenario(sp, seed, limits, init_noise, duration)
             for label, brain in brains:
                 t0 = time.perf_counter()
-                traj, ep = run_episode(brain, scen, seed, lim, action_mode, duration, name=label)
-                row = {"controller": label, "scenario": sc, "seed": int(seed), "limits": lim,
+                traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label)
+                row = {"controller": label, "scenario": sp.label, "seed": seed, "limits": sp.limits,
                        "action_mode": action_mode, "init_noise": float(init_noise),
                        "duration_s": ep["duration_s"], **score_trajectory(traj, ep),
                        "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 rows.append(row)
+                if out_dir:
+                    meta = {"row": row, "episode": ep, "scenario_name": scen.name}
+                    save_episode(traj, episode_path(out_dir, label, sp.label, seed), meta)
                 if keep_trajectories:
-                    trajs[(label, sc, int(seed))] = traj
+                    trajs[(label, sp.label, seed)] = traj
                 if progress:
                     progress(row)
     if out_dir:
         write_rows(rows, os.path.join(out_dir, "episodes.csv"))
-        meta = {"controllers": [b[0] for b in brains], "scenarios": list(scenarios), "seeds": [int(s) for s in seeds],
+        meta = {"controllers": [b[0] for b in brains], "scenarios": [s.label for s in specs_], "seeds": seeds,
                 "limits": limits, "action_mode": action_mode, "init_noise": init_noise, "duration": duration,
                 "versions": versions(), "policies": _policy_meta(brains), "controller_specs": specs,
-                "policy_dir": policy_dir}  # fmt: skip
+                "policy_dir": policy_dir, "episode_files": "episodes/{controller}__{scenario}__s{seed}.npz",
+                }  # fmt: skip
         with open(os.path.join(out_dir, "eval_meta.json"), "w") as fh:
             json.dump(meta, fh, indent=2)
     return (rows, trajs) if keep_trajectories else rows
@@ -301,65 +483,104 @@ def versions() -> dict:
     return v
 
 
-def write_rows(rows, path):
-    d = os.path.dirname(path)
-    if d:
-        os.makedirs(d, exist_ok=True)
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=ROW_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
+_SEED_PART = re.compile(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?")
 
 
-def read_rows(path) -> list[dict]:
-    num = {"seed", "steps"}
-    flags = {"collision", "formation_lost", "numerical_error", "terminated_early"}
-    text = {"controller", "scenario", "limits", "action_mode"}
-    out = []
-    with open(path) as fh:
-        for r in csv.DictReader(fh):
-            row = {}
-            for k, v in r.items():
-                if k in text:
-                    row[k] = v
-                elif k in flags:
-                    row[k] = v == "True"
-                elif k in num:
-                    row[k] = int(v)
-                else:
-                    row[k] = float(v) if v not in ("", "None") else float("nan")
-            out.append(row)
-    return out
-
-
-def _seeds(text: str):
+def parse_seeds(text: str) -> list[int]:
+    """``0-4`` -> [0..4], ``0,2,5`` -> [0, 2, 5]; else (``a``, ``5-``, ``3-1``, ``1.5``, repeats) ValueError."""
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"--seeds: expected N, A-B or a comma list of them (e.g. 0-9 or 0,2,5), got {text!r}")
     out = []
     for part in text.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        elif part.strip():
-            out.append(int(part))
+        m = _SEED_PART.fullmatch(part)
+        if not m:
+            raise ValueError(f"--seeds: {part.strip()!r} in {text!r} is not a seed N or a range A-B "
+                             "(non-negative integers, e.g. 0-9 or 0,2,5)")  # fmt: skip
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        if b < a:
+            raise ValueError(f"--seeds: range {part.strip()!r} is empty (A-B needs A <= B)")
+        out.extend(range(a, b + 1))
+    dup = sorted({s for s in out if out.count(s) > 1})
+    if dup:
+        raise ValueError(f"--seeds: seed(s) {', '.join(map(str, dup))} given twice in {text!r}")
     return out
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n")[0])
-    p.add_argument("--controllers", default=",".join(CONTROLLERS))
-    p.add_argument(
-        "--scenarios",
-        default="F1,disturbance,uncertainty",
-        help="comma list; NAME@none / NAME@realistic overrides --limits for that scenario",
-    )
+def check_out_dir(path: str) -> str:
+    """``path`` as a writable directory (created if absent); ValueError if it is a file or not writable."""
+    import tempfile
+
+    if not path or not path.strip():
+        raise ValueError("--out: empty path")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--out {path!r} is an existing file, not a directory")
+    try:
+        os.makedirs(path, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--out {path!r} is not a writable directory ({exc.strerror or exc})") from exc
+    return path
+
+
+def _finite(name, cond):
+    def parse(text):
+        try:
+            x = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(x) and cond(x)):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number {cond.__doc__}, got {text!r}")
+        return x
+
+    return parse
+
+
+def _nonneg(x):
+    """>= 0"""
+    return x >= 0
+
+
+def _positive(x):
+    """> 0"""
+    return x > 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="auvform evaluate", description=__doc__.split("\n")[0])
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list of names or NAME=FILE.npz")
+    p.add_argument("--scenarios", default="F1,disturbance,uncertainty",
+                   help="comma list (may be empty with --scenario-file); NAME@none / NAME@realistic overrides "
+                        "--limits for that scenario; random, random-N")  # fmt: skip
+    p.add_argument("--scenario-file", action="append", default=[], metavar="PATH",
+                   help="a .toml scenario file (repeatable), run after --scenarios; label: the file stem")  # fmt: skip
     p.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,1,5")
-    p.add_argument("--limits", default="realistic", choices=("none", "realistic"))
+    p.add_argument("--limits", default="realistic", choices=LIMIT_CHOICES)
     p.add_argument("--action-mode", default="velocity", choices=("velocity", "force"))
-    p.add_argument("--init-noise", type=float, default=0.5, help="seeded start perturbation (m)")
-    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--init-noise", type=_finite("--init-noise", _nonneg), default=0.5,
+                   help="seeded start perturbation (m), >= 0")  # fmt: skip
+    p.add_argument("--duration", type=_finite("--duration", _positive), default=None, help="episode length (s), > 0")
     p.add_argument("--out", default="runs/eval")
     p.add_argument("--report", action="store_true", help="also write report.md and figures")
-    args = p.parse_args(argv)
+    p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
+    return p
+
+
+def _main(argv) -> int:
+    from auvform_env.batch import EnvConfig
+
+    args = build_parser().parse_args(argv)
+    # every user error is found here, before the first episode
+    try:
+        seeds = parse_seeds(args.seeds)
+        names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        brains, _ = build_controllers(names, EnvConfig(limits=args.limits, action_mode=args.action_mode))
+        scen = [s.strip() for s in args.scenarios.split(",") if s.strip()] + list(args.scenario_file)
+        resolve_specs(scen, args.limits)
+        check_out_dir(args.out)
+    except (ValueError, FileNotFoundError) as exc:
+        raise UserError(str(exc)) from exc
     t0 = time.perf_counter()
 
     def progress(r):
@@ -367,14 +588,18 @@ def main(argv=None) -> int:
               f"return {r['return']:.4g} lost {r['formation_lost']} coll {r['collision']} ({r['wall_s']:.2f} s)",
               flush=True)  # fmt: skip
 
-    evaluate(args.controllers.split(","), args.scenarios.split(","), _seeds(args.seeds), args.limits, args.out,
-             args.action_mode, args.init_noise, args.duration, progress=progress)  # fmt: skip
+    evaluate(names, scen, seeds, args.limits, args.out, args.action_mode, args.init_noise, args.duration,
+             progress=progress)  # fmt: skip
     print(f"wrote {os.path.join(args.out, 'episodes.csv')} in {time.perf_counter() - t0:.1f} s")
     if args.report:
         from .report import write_report
 
         print(f"wrote {write_report(args.out)}")
     return 0
+
+
+def main(argv=None) -> int:
+    return run_cli("auvform evaluate", argv, _main)
 
 
 if __name__ == "__main__":

@@ -6,11 +6,18 @@ mean (``scipy.stats.bootstrap``) of the steady RMS error, settling time, return,
 and control effort; the fraction of paired seeds on which each learned controller's steady RMS
 is lower than the baseline's ("P(beats baseline)"); and figures (``run_dir/figures``): overlaid
 trajectories (Fig. 4 style), follower position error vs time for every controller (Fig. 5 style)
-and follower forces (Fig. 7 style) of one seed per scenario, re-simulated deterministically.
+and follower forces (Fig. 7 style) of one seed per scenario, drawn from the episode files
+(``run_dir/episodes/*.npz``, :mod:`agents.results`). The report only reads files: it runs no
+environment and no controller.
+
+::
+
+    auvform report RUN_DIR [--baseline lyapunov-3in] [--no-figures] [--debug]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -18,7 +25,8 @@ import sys
 
 import numpy as np
 
-from .evaluate import read_rows
+from .results import ResultsError, episode_path, load_episode, read_meta, read_rows, safe_label
+from .usage import ArgumentParser, UserError, run_cli
 
 LEARNED = ("ppo", "residual")
 METRICS = (
@@ -81,35 +89,26 @@ def _cell(s, spec):
 
 
 def _figures(run_dir, meta, rows, scenarios, controllers):
-    """Re-simulate the first seed of each scenario for every controller; Fig. 4/5/7-style comparisons."""
+    """Fig. 4/5/7-style comparisons of the first seed of each scenario, from the saved episode files."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from auvform_env.batch import EnvConfig
-
-    from .evaluate import episode_scenario, make_controller, parse_spec, run_episode
-
     fig_dir = os.path.join(run_dir, "figures")
-    os.makedirs(fig_dir, exist_ok=True)
-    mode = meta.get("action_mode", "velocity")
     files = []
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for sc in scenarios:
         seed = min(r["seed"] for r in rows if r["scenario"] == sc)
-        limits = parse_spec(sc, meta.get("limits", "realistic"))[1]
-        cfg = EnvConfig(limits=limits, action_mode=mode)
-        scen = episode_scenario(sc, seed, limits, meta.get("init_noise", 0.0), meta.get("duration"))
         trajs = {}
         for c in controllers:
-            try:
-                brain = make_controller(meta.get("controller_specs", {}).get(c, c), cfg, meta.get("policy_dir"))
-            except (FileNotFoundError, ValueError):
-                continue
-            trajs[c], _ = run_episode(brain, scen, seed, limits, mode, meta.get("duration"), name=c)
+            path = episode_path(run_dir, c, sc, seed)
+            if os.path.exists(path):
+                trajs[c] = load_episode(path)
         if not trajs:
             continue
+        os.makedirs(fig_dir, exist_ok=True)
+        stem = safe_label(sc)
         # Fig. 4 style: x-y paths of every vehicle, one colour per controller, reference path dashed
         fig, ax = plt.subplots(figsize=(6.5, 6))
         first = next(iter(trajs.values()))
@@ -125,7 +124,7 @@ def _figures(run_dir, meta, rows, scenarios, controllers):
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(fontsize=8)
         ax.set_title(f"{sc} seed {seed}: paths (leader grey)")
-        files.append(_save(fig, fig_dir, f"{sc}_trajectories.png"))
+        files.append(_save(fig, fig_dir, f"{stem}_trajectories.png"))
         # Fig. 5 style: follower position error |e_xy| vs time, per controller
         fig, ax = plt.subplots(figsize=(7, 4))
         for k, (c, tr) in enumerate(trajs.items()):
@@ -138,7 +137,7 @@ def _figures(run_dir, meta, rows, scenarios, controllers):
         ax.axhline(0.05, color="k", lw=0.6, ls=":")
         ax.legend(fontsize=8)
         ax.set_title(f"{sc} seed {seed}: follower position errors")
-        files.append(_save(fig, fig_dir, f"{sc}_errors.png"))
+        files.append(_save(fig, fig_dir, f"{stem}_errors.png"))
         # Fig. 7 style: follower forces per component
         fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
         for k, (c, tr) in enumerate(trajs.items()):
@@ -150,7 +149,7 @@ def _figures(run_dir, meta, rows, scenarios, controllers):
         axes[0].legend(fontsize=8)
         axes[-1].set_xlabel("t (s)")
         axes[0].set_title(f"{sc} seed {seed}: follower forces")
-        files.append(_save(fig, fig_dir, f"{sc}_forces.png"))
+        files.append(_save(fig, fig_dir, f"{stem}_forces.png"))
     return files
 
 
@@ -165,13 +164,17 @@ def _save(fig, d, name):
 
 
 def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = True, figure_scenarios=None) -> str:
-    """Write ``run_dir/report.md`` from ``run_dir/episodes.csv`` (+ ``eval_meta.json``); returns its path.
+    """Write ``run_dir/report.md`` from ``run_dir/episodes.csv``, ``eval_meta.json`` and ``episodes/*.npz``.
 
-    ``figure_scenarios``: the scenarios to draw (default: every scenario of the run).
+    Returns its path. ``figure_scenarios``: the scenarios to draw (default: every scenario of the
+    run). :class:`~agents.results.ResultsError` when the directory or its CSV is missing, empty or
+    malformed.
     """
+    if not os.path.isdir(run_dir):
+        what = "is a file, not a run directory" if os.path.exists(run_dir) else "no such directory"
+        raise ResultsError(f"{run_dir}: {what}")
     rows = read_rows(os.path.join(run_dir, "episodes.csv"))
-    meta_path = os.path.join(run_dir, "eval_meta.json")
-    meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {}
+    meta = read_meta(run_dir)
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
@@ -212,6 +215,11 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
     if figures:
         drawn = [sc for sc in scenarios if figure_scenarios is None or sc in figure_scenarios]
         files = _figures(run_dir, meta, rows, drawn, controllers)
+        if not files and drawn:
+            lines += [
+                "No figures: this run has no episode files (`episodes/*.npz`); evaluate it again to draw them.",
+                "",
+            ]
         if files:
             lines += ["## Figures", ""]
             for f in files:
@@ -229,13 +237,27 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
     return path
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv:
-        print("usage: python -m agents.report RUN_DIR", file=sys.stderr)
-        return 2
-    print(write_report(argv[0]))
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgumentParser(prog="auvform report", description="Markdown report (tables and figures) of an evaluation run")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="the --out directory of `auvform evaluate`")
+    p.add_argument("--baseline", default="lyapunov-3in", help="controller the learned ones are compared with")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
+    return p
+
+
+def _main(argv) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        path = write_report(args.run_dir, baseline=args.baseline, figures=not args.no_figures)
+    except ResultsError as exc:
+        raise UserError(str(exc)) from exc
+    print(path)
     return 0
+
+
+def main(argv=None) -> int:
+    return run_cli("auvform report", argv, _main)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The three rooms import one way only, and the core imports without torch."""
+"""The three rooms import one way only, no module import circle anywhere, and the core imports without torch."""
 
 import ast
 import pathlib
@@ -17,6 +17,109 @@ def _imports(package):
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 found.add((f.name, node.module.split(".")[0]))
     return found
+
+
+PACKAGES = ("auvform_env", "baselines", "agents")
+
+
+def _module_name(f: pathlib.Path) -> str:
+    parts = list(f.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(packages=PACKAGES) -> dict:
+    """{module: {imported project modules}} over every .py file of ``packages``, imports inside functions included.
+
+    ``from P import name`` points at module ``P.name`` when that is a module of the project, else at ``P``;
+    relative imports are resolved against the importing module's package.
+    """
+    files = {_module_name(f): f for pkg in packages for f in (ROOT / pkg).rglob("*.py")}
+    graph = {}
+    for mod, f in files.items():
+        package = mod if f.name == "__init__.py" else mod.rpartition(".")[0]
+        deps = set()
+
+        def add(target, mod=mod, deps=deps):
+            while target and target not in files:  # `import a.b.c` where only a.b is a module of ours
+                target = target.rpartition(".")[0]
+            if target and target != mod:
+                deps.add(target)
+
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    add(alias.name)
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")
+                    base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
+                    base = ".".join(base)
+                    src = f"{base}.{node.module}" if node.module else base
+                else:
+                    src = node.module
+                for alias in node.names:
+                    full = f"{src}.{alias.name}"
+                    add(full if full in files else src)
+        graph[mod] = deps
+    return graph
+
+
+def find_cycle(graph: dict):
+    """One import circle as [m0, m1, ..., m0], or None."""
+    state, stack = {}, []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for d in sorted(graph.get(m, ())):
+            if state.get(d) == 1:
+                return stack[stack.index(d) :] + [d]
+            if d not in state:
+                found = visit(d)
+                if found:
+                    return found
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state:
+            found = visit(m)
+            if found:
+                return found
+    return None
+
+
+def test_import_graph_covers_every_module_and_resolves_relative_imports():
+    g = import_graph()
+    assert {"auvform_env.batch", "baselines.brains", "agents.evaluate", "agents.report", "agents.results"} <= set(g)
+    assert "auvform_env.formation" in g["auvform_env.batch"]  # from .formation import ...
+    assert "agents.results" in g["agents.report"]  # from .results import ...
+    assert "baselines.brains" in g["agents.evaluate"]  # inside a function
+
+
+def test_find_cycle_reports_the_circle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+
+
+def test_no_import_circle_anywhere():
+    cycle = find_cycle(import_graph())
+    assert cycle is None, "import circle: " + " -> ".join(cycle)
+
+
+def test_report_reads_files_only():
+    """The report never imports the evaluation, an environment or a controller: it reads the run's files."""
+    g = import_graph()
+    seen, todo = set(), ["agents.report"]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(g[m])
+    bad = sorted(m for m in seen if m in ("agents.evaluate", "auvform_env.parallel_env", "auvform_env.batch")
+                 or m.startswith("baselines"))  # fmt: skip
+    assert not bad, f"agents.report reaches {bad}"
 
 
 def test_world_imports_neither_baselines_nor_agents():

@@ -1,0 +1,412 @@
+"""Evaluation: scores from the true state, any scenario spec, episode files, and one-line user errors."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from agents import evaluate as ev
+from agents import results
+from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.scenarios import SCENARIOS, get_scenario
+from baselines.brains import LyapunovFollower
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def strip(rows, drop=("wall_s",)):
+    """Rows comparable with ==: NaN as a string, wall time aside."""
+    return [{k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items() if k not in drop}
+            for r in rows]  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- scores from the true state
+
+
+def test_true_errors_equal_the_clean_observation_and_prefer_batch_errors():
+    b = FormationBatch(EnvConfig(scenario="F3-1"), 1)
+    obs = b.reset(seed=0)
+    brain = LyapunovFollower("three-input")
+    for _ in range(30):
+        e = ev.true_errors(b, 0)
+        assert e.dtype == np.float64 and e.shape == (b.n, 3)
+        np.testing.assert_allclose(e, obs[0, :, :3], atol=2e-5)  # the observation is the same Eq. 24, float32
+        obs = b.step(brain.act(obs[0])[None])[0]
+    b.errors = np.full((1, b.n, 3), 7.0)  # a batch that keeps its own true errors is used as is
+    np.testing.assert_array_equal(ev.true_errors(b, 0), 7.0)
+
+
+class _Oracle:
+    """The three-input law, acting on the *clean* observation whatever the env hands it.
+
+    With the env's observations corrupted, the closed loop is unchanged; so an evaluation that scored
+    from the observation would see the noise, one that scores from the true state would not.
+    """
+
+    name = "lyapunov-3in"
+
+    def __init__(self, clean):
+        self.inner = LyapunovFollower("three-input")
+        self.clean = clean
+        self.corrupted_inputs = 0
+
+    def reset(self, seed=None):
+        self.inner.reset(seed)
+
+    def act(self, o):
+        if "obs" in self.clean:
+            truth = self.clean["obs"][0]
+            assert o.shape == truth.shape
+            self.corrupted_inputs += int(np.abs(o[:, :3] - truth[:, :3]).mean() > 0.5)
+            o = truth
+        return self.inner.act(o)
+
+
+def test_scores_come_from_the_true_state_not_the_observation(monkeypatch):
+    kw = dict(scenarios=["F1", "random-3"], seeds=[0, 1], limits="realistic", duration=1.5, init_noise=0.5,
+              keep_trajectories=True)  # fmt: skip
+    clean_rows, clean_trajs = ev.evaluate([_Oracle({})], **kw)
+
+    store = {}
+    real_step, real_reset = FormationBatch.step, FormationBatch.reset
+    rng = np.random.default_rng(0)
+
+    def corrupt(batch, obs):
+        store["obs"] = obs.copy()
+        noise = rng.normal(0.0, 0.3, obs.shape).astype(np.float32)
+        noise[..., :3] += np.float32(1.0)  # every error component off by ~1 m / 1 rad
+        batch.obs[...] = obs + noise  # what the env returns and what batch.obs holds: both corrupted
+        return batch.obs.copy()
+
+    def noisy_step(self, actions):
+        obs, *rest = real_step(self, actions)
+        return (corrupt(self, obs), *rest)
+
+    def noisy_reset(self, seed=None, scenarios=None):
+        return corrupt(self, real_reset(self, seed=seed, scenarios=scenarios))
+
+    monkeypatch.setattr(FormationBatch, "step", noisy_step)
+    monkeypatch.setattr(FormationBatch, "reset", noisy_reset)
+    oracle = _Oracle(store)
+    noisy_rows, noisy_trajs = ev.evaluate([oracle], **kw)
+
+    steps = sum(r["steps"] for r in noisy_rows)
+    assert oracle.corrupted_inputs == steps > 0  # the noise really reached the controller, at every step
+    assert strip(noisy_rows) == strip(clean_rows)
+    for key, tr in clean_trajs.items():
+        np.testing.assert_array_equal(noisy_trajs[key].errors, tr.errors)
+        np.testing.assert_array_equal(noisy_trajs[key].lyapunov, tr.lyapunov)
+    # and the noise is large enough to move the scores, had they been computed from the observation
+    tr = clean_trajs[("lyapunov-3in", "F1", 0)]
+    shifted = ev.score_trajectory(_with_errors(tr, tr.errors[:, 1:] + 1.0), _episode(clean_rows[0]))
+    assert abs(shifted["steady_rms_m"] - clean_rows[0]["steady_rms_m"]) > 0.5
+
+
+def _with_errors(tr, fol_errors):
+    import dataclasses
+
+    err = tr.errors.copy()
+    err[:, 1:] = fol_errors
+    return dataclasses.replace(tr, errors=err)
+
+
+def _episode(row):
+    return {"truncated": not row["terminated_early"], "steps": row["steps"], "return_per_follower": [0.0],
+            "collision": row["collision"], "formation_lost": row["formation_lost"],
+            "numerical_error": row["numerical_error"]}  # fmt: skip
+
+
+def test_follower_lyapunov_uses_the_scenario_gains():
+    g = get_scenario("F1").gains
+    _, trajs = ev.evaluate(["lyapunov-3in"], ["F1"], [0], duration=0.3, keep_trajectories=True)
+    tr = trajs[("lyapunov-3in", "F1", 0)]
+    e = tr.errors[:, 1:]
+    u2 = 0.5 * (e[..., 0] ** 2 + e[..., 1] ** 2) + g.a * g.gamma[2] * e[..., 2] ** 2 / (2 * g.gamma[1])
+    np.testing.assert_allclose(tr.lyapunov[:, 1:], u2, rtol=1e-12)
+    assert tr.a == g.a
+
+
+# ----------------------------------------------------------------------------- scenario specs
+
+
+def test_evaluate_takes_scenario_objects_names_and_limits():
+    mine = get_scenario("F1").with_options(name="my-F1")
+    rows = ev.evaluate(["lyapunov-3in"], [mine, "F1", "F1@none"], [0, 1], duration=0.5, init_noise=0.3)
+    assert [r["scenario"] for r in rows] == ["my-F1"] * 2 + ["F1"] * 2 + ["F1@none"] * 2
+    assert [r["limits"] for r in rows] == ["realistic"] * 4 + ["none"] * 2
+    # a Scenario object is perturbed by the seed exactly like its registered name
+    assert strip(rows[:2], ("wall_s", "scenario")) == strip(rows[2:4], ("wall_s", "scenario"))
+
+
+def test_seed_perturbs_any_scenario_with_the_documented_draws():
+    s = get_scenario("F4")
+
+    def reference(scenario, seed, radius):  # the draws of the issue, written out
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA11F]))
+        out = []
+        for f in scenario.followers0:
+            r, a = radius * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+            out.append((f[0] + r * math.cos(a), f[1] + r * math.sin(a), f[2] + rng.uniform(-0.2, 0.2), *f[3:]))
+        return tuple(out)
+
+    for seed in (0, 3):
+        got = ev.episode_scenario("F4", seed, "realistic", 0.5).followers0
+        np.testing.assert_allclose(got, reference(s, seed, 0.5), rtol=0, atol=1e-15)
+        obj = ev.episode_scenario(s.with_options(name="x"), seed, "realistic", 0.5).followers0
+        np.testing.assert_array_equal(obj, got)
+    for spec in ("random", "random-4"):  # the random families too: same draws on top of the drawn start
+        base = ev.episode_scenario(spec, 2, "none", 0.0)
+        moved = ev.episode_scenario(spec, 2, "none", 0.5)
+        np.testing.assert_allclose(moved.followers0, reference(base, 2, 0.5), atol=1e-15)
+    assert ev.episode_scenario("F4", 0, "none", 0.0).followers0 == s.followers0
+
+
+def test_random_spec_runs_the_scenario_the_env_draws():
+    scen = ev.episode_scenario("random", 4, "realistic", 0.0, duration=2.0)
+    b = FormationBatch(EnvConfig(scenario="random", limits="realistic", duration=2.0), 1)
+    b.reset(seed=4)
+    assert scen == b.scenarios[0]
+
+
+def test_scenario_file_spec(tmp_path, monkeypatch):
+    """A .toml path is loaded through auvform_env.scenario_io.load_scenario; the label is the file stem."""
+    path = tmp_path / "my_case.toml"
+    path.write_text("# stand-in\n")
+    loaded = []
+    fake = types.ModuleType("auvform_env.scenario_io")
+
+    def load_scenario(p):
+        loaded.append(os.fspath(p))
+        return get_scenario("F1").with_options(name="inner-name")
+
+    fake.load_scenario = load_scenario
+    monkeypatch.setitem(sys.modules, "auvform_env.scenario_io", fake)
+    rows = ev.evaluate(["lyapunov-3in"], [str(path), f"{path}@none"], [0], duration=0.3)
+    assert [r["scenario"] for r in rows] == ["my_case", "my_case@none"]
+    assert [r["limits"] for r in rows] == ["realistic", "none"]
+    assert loaded == [str(path)] * len(loaded) and loaded
+    with pytest.raises(ValueError, match="no such file"):
+        ev.resolve_spec(str(tmp_path / "absent.toml"))
+
+
+def test_bad_specs_are_refused_before_any_episode(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("an episode ran")
+
+    monkeypatch.setattr(ev, "run_episode", boom)
+    for spec, match in (("F9", "allowed: F1"), ("F1@huge", "limits"), ("random-x", "random-N"), ("", "allowed")):
+        with pytest.raises(ValueError, match=match):
+            ev.evaluate(["lyapunov"], ["F1", spec], [0])
+    with pytest.raises(ValueError, match="twice"):
+        ev.evaluate(["lyapunov"], ["F1", "F1"], [0])
+    with pytest.raises(ValueError, match="unknown controller"):
+        ev.evaluate(["lyapunov", "nope"], ["F1"], [0])
+    with pytest.raises(ValueError, match="init_noise"):
+        ev.evaluate(["lyapunov"], ["F1"], [0], init_noise=float("nan"))
+    with pytest.raises(ValueError, match="duration"):
+        ev.evaluate(["lyapunov"], ["F1"], [0], duration=0.0)
+
+
+# ----------------------------------------------------------------------------- episode files
+
+
+def test_episode_file_round_trip_without_pickle(tmp_path):
+    _, trajs = ev.evaluate(["lyapunov"], ["F2-1@none"], [0], duration=0.5, keep_trajectories=True)
+    tr = trajs[("lyapunov", "F2-1@none", 0)]
+    path = results.episode_path(str(tmp_path), "lyapunov", "F2-1@none", 0)
+    results.save_episode(tr, path, {"row": {"seed": 0, "x": float("nan")}})
+    with np.load(path, allow_pickle=False) as z:  # plain arrays only
+        assert all(z[k].dtype != object for k in z.files)
+    back = results.load_episode(path)
+    for k in results.EPISODE_ARRAYS:
+        np.testing.assert_array_equal(getattr(back, k), getattr(tr, k))
+    assert (back.scenario, back.controller, back.a, back.diverged_time) == (tr.scenario, tr.controller, tr.a, None)
+    assert back.info["meta"]["row"]["seed"] == 0 and math.isnan(back.info["meta"]["row"]["x"])
+
+
+def test_episode_paths_are_sanitised_and_distinct(tmp_path):
+    out = str(tmp_path)
+    labels = ["F1", "F1@none", "a/b", "../x", "..", "a b", "a_b", "a__b", "a~5Fb", "", "é"]
+    paths = {results.episode_path(out, c, s, 0) for c in labels for s in labels}
+    assert len(paths) == len(labels) ** 2
+    for p in paths:
+        assert os.path.dirname(p) == os.path.join(out, "episodes")
+        assert "/" not in os.path.basename(p) and " " not in os.path.basename(p)
+    assert os.path.basename(results.episode_path(out, "lyapunov-3in", "F1@none", 3)) == "lyapunov-3in__F1@none__s3.npz"
+
+
+def test_evaluate_writes_one_episode_file_per_row_and_report_reads_only_files(tmp_path, monkeypatch):
+    out = str(tmp_path / "run")
+    rows = ev.evaluate(["lyapunov", "lyapunov-3in"], ["F1@none", "random-3"], [0, 1], duration=0.6, out_dir=out)
+    files = sorted(os.listdir(os.path.join(out, "episodes")))
+    assert len(files) == len(rows) == 8
+    for r in rows:
+        tr = results.load_episode(results.episode_path(out, r["controller"], r["scenario"], r["seed"]))
+        assert strip([{**ev.score_trajectory(tr, tr.info["meta"]["episode"])}]) == strip(
+            [{k: r[k] for k in ev.score_trajectory(tr, tr.info["meta"]["episode"])}]
+        )
+    assert strip(results.read_rows(os.path.join(out, "episodes.csv"))) == strip(rows)
+
+    def boom(*a, **k):
+        raise AssertionError("the report ran an episode")
+
+    monkeypatch.setattr(ev, "run_episode", boom)
+    monkeypatch.setattr(ev, "make_controller", boom)
+    from agents.report import write_report
+
+    text = open(write_report(out)).read()
+    for sc in ("F1@none", "random-3"):
+        for kind in ("trajectories", "errors", "forces"):
+            name = f"{sc}_{kind}.png"
+            assert os.path.getsize(os.path.join(out, "figures", name)) > 1000
+            assert f"figures/{name}" in text
+    code = (
+        "import sys; from agents.report import write_report; write_report(sys.argv[1])\n"
+        "bad = [m for m in ('agents.evaluate', 'baselines.brains', 'agents.policy') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, out], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": ROOT})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_report_without_episode_files_still_writes_tables(tmp_path):
+    out = str(tmp_path / "old")
+    ev.evaluate(["lyapunov"], ["F1"], [0], duration=0.3, out_dir=out)
+    for f in os.listdir(os.path.join(out, "episodes")):
+        os.remove(os.path.join(out, "episodes", f))
+    from agents.report import write_report
+
+    text = open(write_report(out)).read()
+    assert "| lyapunov |" in text and "No figures" in text
+
+
+# ----------------------------------------------------------------------------- command-line user errors
+
+
+def _cli(*args, patch_episodes=True, cwd=None):
+    """``auvform ARGS`` in a real process; episodes raise, so a user error must be found before them."""
+    code = (
+        "import sys\n"
+        "import agents.evaluate as ev\n"
+        "def boom(*a, **k):\n"
+        "    raise SystemExit('an episode ran')\n"
+        f"if {patch_episodes!r}: ev.run_episode = boom\n"
+        "from agents.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120,
+                          cwd=cwd or ROOT, env={**os.environ, "PYTHONPATH": ROOT})  # fmt: skip
+
+
+def _user_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(("auvform evaluate: error:", "auvform report: error:")), lines[0]
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+BAD_SEEDS = ("a", "5-", "-", "1.5", "1-2-3", "3-1", " ", "", "0,,2", "-1", "0,0")
+
+
+@pytest.mark.parametrize("text", BAD_SEEDS)
+def test_parse_seeds_rejects(text):
+    with pytest.raises(ValueError, match="--seeds"):
+        ev.parse_seeds(text)
+
+
+def test_parse_seeds_accepts():
+    assert ev.parse_seeds("0-4") == [0, 1, 2, 3, 4]
+    assert ev.parse_seeds("0,2,5") == [0, 2, 5]
+    assert ev.parse_seeds("7") == [7]
+    assert ev.parse_seeds("0-2,5") == [0, 1, 2, 5]
+
+
+@pytest.mark.parametrize("text", ("a", "5-", "-", "1.5", "1-2-3", "3-1", " "))
+def test_cli_bad_seeds(tmp_path, text):
+    _user_error(_cli("evaluate", "--seeds", text, "--out", str(tmp_path / "o")), "--seeds")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_unknown_controller_and_scenario(tmp_path):
+    line = _user_error(_cli("evaluate", "--controllers", "lyapunov,nope", "--seeds", "0", "--out", str(tmp_path)))
+    assert "nope" in line and all(c in line for c in ev.CONTROLLERS)
+    line = _user_error(_cli("evaluate", "--scenarios", "F1,F9", "--seeds", "0", "--out", str(tmp_path)))
+    assert "F9" in line and all(n in line for n in SCENARIOS) and "random-N" in line
+    _user_error(_cli("evaluate", "--scenarios", "", "--seeds", "0", "--out", str(tmp_path)), "no scenarios")
+    _user_error(_cli("evaluate", "--scenario-file", str(tmp_path / "x.toml"), "--out", str(tmp_path)), "x.toml")
+    _user_error(_cli("evaluate", "--controllers", "p=" + str(tmp_path / "no.npz"), "--out", str(tmp_path)), "no.npz")
+
+
+def test_cli_out_must_be_a_writable_directory(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    _user_error(_cli("evaluate", "--seeds", "0", "--out", str(f)), "file")
+    _user_error(_cli("evaluate", "--seeds", "0", "--out", str(f / "sub")), "not a writable directory")
+    if os.geteuid() != 0:  # root writes anywhere
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        try:
+            _user_error(_cli("evaluate", "--seeds", "0", "--out", str(ro)), "not a writable directory")
+        finally:
+            ro.chmod(0o700)
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [(("--init-noise", "-0.1"), "--init-noise"), (("--init-noise", "nan"), "--init-noise"),
+     (("--init-noise", "inf"), "--init-noise"), (("--init-noise", "x"), "--init-noise"),
+     (("--duration", "0"), "--duration"), (("--duration", "-1"), "--duration"), (("--duration", "inf"), "--duration"),
+     (("--duration", "nan"), "--duration"), (("--limits", "huge"), "--limits"), (("--bogus",), "--bogus")],
+)  # fmt: skip
+def test_cli_bad_numbers_and_options(tmp_path, args, needle):
+    _user_error(_cli("evaluate", "--seeds", "0", "--out", str(tmp_path), *args), needle)
+
+
+def test_cli_debug_shows_the_traceback(tmp_path):
+    proc = _cli("evaluate", "--seeds", "5-", "--out", str(tmp_path), "--debug")
+    assert proc.returncode != 0 and "Traceback" in proc.stderr and "UserError" in proc.stderr
+
+
+def test_cli_report_errors(tmp_path):
+    _user_error(_cli("report", str(tmp_path / "absent")), "no such directory")
+    _user_error(_cli("report", str(tmp_path)), "episodes.csv")  # an empty directory
+    run = tmp_path / "run"
+    _user_error(_cli("report"), "RUN_DIR")
+    ev.evaluate(["lyapunov"], ["F1"], [0, 1], duration=0.3, out_dir=str(run))
+    csv_path = run / "episodes.csv"
+    good = csv_path.read_text()
+    csv_path.write_text("")
+    _user_error(_cli("report", str(run)), "empty")
+    csv_path.write_text(good.splitlines()[0] + "\n")
+    _user_error(_cli("report", str(run)), "no episodes")
+    csv_path.write_text(good[: len(good) - 40])  # cut inside the last row
+    _user_error(_cli("report", str(run)), "truncated")
+    csv_path.write_text("a,b\n1,2\n")
+    _user_error(_cli("report", str(run)), "missing columns")
+    csv_path.write_text(good.replace(",False,", ",maybe,", 1))
+    _user_error(_cli("report", str(run)), "malformed")
+    csv_path.write_text(good)
+    proc = _cli("report", str(run), "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    assert (run / "report.md").exists()
+
+
+def test_cli_evaluate_then_report_end_to_end(tmp_path):
+    out = tmp_path / "ev"
+    args = ["--controllers", "lyapunov-3in", "--scenarios", "F1@none", "--seeds", "0,2", "--duration", "0.5"]
+    proc = _cli("evaluate", *args, "--init-noise", "0", "--out", str(out), "--report", patch_episodes=False)
+    assert proc.returncode == 0, proc.stderr
+    assert len(results.read_rows(str(out / "episodes.csv"))) == 2
+    assert sorted(os.listdir(out / "episodes")) == ["lyapunov-3in__F1@none__s0.npz", "lyapunov-3in__F1@none__s2.npz"]
+    assert "figures/F1@none_errors.png" in (out / "report.md").read_text()
