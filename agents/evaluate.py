@@ -2,18 +2,29 @@
 
 ::
 
-    python -m agents.evaluate --controllers lyapunov,lyapunov-3in,ppo,residual \\
-        --scenarios F1,disturbance,uncertainty --seeds 0-9 --limits realistic --out runs/eval
+    auvform evaluate --controllers lyapunov,lyapunov-3in,ppo,residual \\
+        --scenarios F1,disturbance@none,random-6 --scenario-file my.toml --seeds 0-9 --out runs/eval
 
 Each episode runs through the PettingZoo ParallelEnv (:mod:`auvform_env.parallel_env`): the
 controller's ``act`` gets the stacked observations of all followers and returns their actions,
-deterministically. The episode is recorded as a :class:`~auvform_env.trajectory.Trajectory` and
-scored by :func:`score_trajectory`, which calls :func:`auvform_env.metrics.trajectory_metrics`
-for every controller (the module-level name ``trajectory_metrics`` is the one swap point).
+deterministically. The episode is recorded from the *true state* only (poses and velocities of
+``batch.y``, commands and forces of ``batch.aux``, the Eq. 24 errors of :func:`true_errors`; the
+observation is never read back, so a noisy observation cannot bias a score) as a
+:class:`~auvform_env.trajectory.Trajectory`, and scored by :func:`score_trajectory`, which calls
+:func:`auvform_env.metrics.trajectory_metrics` for every controller (the module-level name
+``trajectory_metrics`` is the one swap point). With ``out_dir`` every episode is saved once
+(:mod:`agents.results`); :mod:`agents.report` reads those files and runs nothing.
 
-Seeds: a registered scenario is deterministic; with ``init_noise > 0`` (m) the seed moves every
-follower's start uniformly within a disk of that radius (heading +-0.2 rad), so seeds give
-different, paired episodes. The ``random`` scenario draws its whole scenario from the seed.
+Scenarios (:func:`resolve_spec`): registered names, ``random`` (the training family), ``random-N``
+(unseen layouts, N followers), each optionally ``@none`` / ``@realistic``; Scenario objects; paths
+to ``.toml`` scenario files. Seeds: a scenario is deterministic; with ``init_noise > 0`` (m) the
+seed moves every follower's start uniformly within a disk of that radius (heading +-0.2 rad,
+:func:`perturb_start`), the same way for every scenario, so seeds give different, paired
+episodes. ``random`` and ``random-N`` also draw the scenario itself from the seed.
+
+User errors (bad seeds, unknown controllers or scenarios, an ``--out`` that is a file or not
+writable, a negative ``--init-noise``, a non-positive ``--duration``) are found before the first
+episode and reported on one line, exit status 2 (``--debug``: the traceback).
 """
 
 from __future__ import annotations
