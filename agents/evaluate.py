@@ -118,10 +118,10 @@ def _load_file(path: str):
         load = getattr(importlib.import_module("auvform_env.scenario_io"), "load_scenario", None)
     except ImportError:
         load = None
-    if load is None:
-        raise ValueError(f"scenario file {path!r}: this version of auvform_env cannot read scenario files")
     if not os.path.isfile(path):
         raise ValueError(f"scenario file {path!r}: no such file")
+    if load is None:
+        raise ValueError(f"scenario file {path!r}: this version of auvform_env cannot read scenario files")
     try:
         return load(path)
     except (OSError, ValueError, TypeError, KeyError) as exc:

@@ -161,6 +161,7 @@ def test_report_from_tiny_run(tiny_run, tmp_path):
 
     out = str(tmp_path / "eval")
     ev.evaluate(_controllers(tiny_run), ["F1"], [0, 1, 2], duration=1.0, init_noise=0.5, out_dir=out)
+    assert len(os.listdir(os.path.join(out, "episodes"))) == 9  # one file per episode: the report's only input
     path = write_report(out)
     text = open(path).read()
     assert "| controller |" in text and "| lyapunov-3in |" in text and "| ppo |" in text
