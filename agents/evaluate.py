@@ -78,7 +78,7 @@ def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: f
     Training uses 3 followers with slots at 1.5-4 m; this draws layouts and team sizes the policy
     never saw, from the seed (the same concrete scenario for every controller).
     """
-    from auvform_env.batch import RandomSpec, random_scenario
+    from auvform_env.random_family import RandomSpec, random_scenario
 
     spec = RandomSpec(n_followers=n_followers, rho_range=(2.0, 5.0), min_slot_gap=1.5,
                       duration=float(duration) if duration is not None else 30.0)  # fmt: skip
@@ -153,7 +153,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         errs.append(err)
         ly = np.empty(N + 1)
         ly[0] = aux[0, 9]
-        ly[1:] = formation_lyapunov(e_f[:, 0], e_f[:, 1], e_f[:, 2], batch._gains[6:9], batch._gains[9])
+        ly[1:] = formation_lyapunov(e_f[:, 0], e_f[:, 1], e_f[:, 2], batch.scenarios[0].gains.gamma, batch.gains.a)
         lyap.append(ly)
         refs.append(path.reference(np.array(t0)))
         ret += [rew[a] for a in agents]
@@ -161,7 +161,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
             flags[k] |= any(info[a][k] for a in agents)
         truncated = all(trunc.values())
         steps += 1
-    a_geom = float(batch._gains[9])
+    a_geom = float(batch.gains.a)
     traj = Trajectory(
         scenario=batch.scenarios[0].name if not isinstance(scenario, str) else scenario,
         controller=name or getattr(controller, "name", type(controller).__name__),
@@ -219,7 +219,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     ``controllers``: names (see :func:`make_controller`) or brain objects with ``name``/``act``/``reset``.
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
     """
-    from auvform_env.batch import EnvConfig
+    from auvform_env.config import EnvConfig
 
     cfg = EnvConfig(limits=limits, action_mode=action_mode)
     brains, specs = [], {}
@@ -281,7 +281,8 @@ def versions() -> dict:
             v[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - optional
             v[mod] = None
-    from auvform_env.batch import OBS_LAYOUT_VERSION, EnvConfig
+    from auvform_env.config import EnvConfig
+    from auvform_env.observe import OBS_LAYOUT_VERSION
 
     cfg = EnvConfig()
     v["obs_layout_version"] = OBS_LAYOUT_VERSION

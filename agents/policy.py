@@ -64,7 +64,7 @@ def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
 def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
     """Write ``model``'s deterministic actor and ``vecnormalize``'s obs statistics to ``path`` (.npz)."""
     import auvform_env
-    from auvform_env.batch import OBS_DIM, OBS_LAYOUT_VERSION, OBS_NAMES
+    from auvform_env.observe import OBS_DIM, OBS_LAYOUT_VERSION, OBS_NAMES
 
     policy = model.policy
     if getattr(policy, "features_extractor_class", None) is not None:
@@ -152,7 +152,7 @@ class NumpyPolicy:
         self.name = name or ("residual" if self.residual else "ppo")
         self._baseline = None
         if self.residual:
-            from auvform_env.batch import EnvConfig
+            from auvform_env.config import EnvConfig
             from baselines.brains import LyapunovFollower
 
             self._baseline = LyapunovFollower(
@@ -165,7 +165,7 @@ class NumpyPolicy:
 
         ``expected_layout`` defaults to the installed :data:`auvform_env.batch.OBS_LAYOUT_VERSION`.
         """
-        from auvform_env.batch import OBS_LAYOUT_VERSION
+        from auvform_env.observe import OBS_LAYOUT_VERSION
 
         if expected_layout is None:
             expected_layout = OBS_LAYOUT_VERSION

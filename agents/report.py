@@ -87,7 +87,7 @@ def _figures(run_dir, meta, rows, scenarios, controllers):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from auvform_env.batch import EnvConfig
+    from auvform_env.config import EnvConfig
 
     from .evaluate import episode_scenario, make_controller, parse_spec, run_episode
 

@@ -13,7 +13,9 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from auvform_env.batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
+from auvform_env.observe import OBS_DIM, OBS_HIGH, OBS_LOW
 
 
 class FormationVecEnv(VecEnv):

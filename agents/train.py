@@ -139,7 +139,7 @@ class TrainConfig:
     """free-form notes stored with the config"""
 
     def __post_init__(self):
-        from auvform_env.batch import ACTION_MODES
+        from auvform_env.config import ACTION_MODES
 
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
@@ -153,7 +153,8 @@ class TrainConfig:
 
     def env_config(self):
         """The :class:`~auvform_env.batch.EnvConfig` of the training environments."""
-        from auvform_env.batch import EnvConfig, RandomSpec
+        from auvform_env.config import EnvConfig
+        from auvform_env.random_family import RandomSpec
 
         kw = {}
         if self.scenario == "random":
@@ -312,7 +313,8 @@ def rollout_batch(act_fn, env_config, num_envs: int, seed: int, settle_frac: flo
     Returns per-follower episode returns (B, N) and steady RMS position error over the last
     ``settle_frac`` of each episode (B, N); NaN where an episode ended early.
     """
-    from auvform_env.batch import OBS_DIM, FormationBatch
+    from auvform_env.batch import FormationBatch
+    from auvform_env.observe import OBS_DIM
 
     batch = FormationBatch(env_config, num_envs)
     obs = batch.reset(seed=seed)
@@ -478,7 +480,7 @@ class _Trainer:
             else float("nan"),
         }  # fmt: skip
         if cfg.eval_f1:
-            from auvform_env.batch import EnvConfig
+            from auvform_env.config import EnvConfig
 
             f1 = EnvConfig(scenario="F1", limits=cfg.limits, action_mode=cfg.action_mode)
             act1 = _sb3_act_fn(

@@ -115,6 +115,23 @@ def formation_error_rate(ex, ey, l1, l2, ui, vi, ri, phi_ref_dot, a):
     return l1 - ui + ey * ri, l2 - vi - (a + ex) * ri, phi_ref_dot - ri
 
 
+@jitable
+def u2(ex, ey, ephi, w_phi):
+    """Eq. 30: U2 = (e_x^2 + e_y^2)/2 + w_phi e_phi^2 with w_phi = a gamma_3 / (2 gamma_2) (pack.GainsRec.w_phi)."""
+    return 0.5 * (ex * ex + ey * ey) + w_phi * ephi * ephi
+
+
 def formation_lyapunov(ex, ey, ephi, gamma, a):
-    """Eq. 30: U2 = (e_x^2 + e_y^2)/2 + a gamma_3 e_phi^2 / (2 gamma_2)."""
-    return 0.5 * (ex**2 + ey**2) + a * gamma[2] * ephi**2 / (2.0 * gamma[1])
+    """Eq. 30 for gamma = (gamma_1, gamma_2, gamma_3), P-C distance a: :func:`u2`, w_phi = a gamma_3 / (2 gamma_2)."""
+    return u2(ex, ey, ephi, a * gamma[2] / (2.0 * gamma[1]))
+
+
+def slot_points(x, y, phi, slots, t):
+    """The slot points C_i^d = P + rho_d (cos, sin)(phi_d + phi) (Eq. 19) of slots (..., N, 4) = (rho_d,
+    phibar, kappa, omega_s) for a leader at (x, y, phi) at time t (each broadcast against the slot axis).
+    Returns (..., N, 2)."""
+    slots = np.asarray(slots, dtype=float)
+    rho, bar, kap, om = (slots[..., k] for k in range(4))
+    phi_d, _ = slot(bar, kap, om, t, phi, 0.0)
+    ang = phi_d + phi
+    return np.stack([x + rho * np.cos(ang), y + rho * np.sin(ang)], axis=-1)

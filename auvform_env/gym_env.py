@@ -16,7 +16,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+from .batch import FormationBatch
+from .config import EnvConfig
+from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
 from .rendering_env import RenderMixin
 
 _INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped")

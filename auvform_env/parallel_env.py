@@ -18,7 +18,9 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from .batch import OBS_DIM, OBS_HIGH, OBS_LOW, EnvConfig, FormationBatch
+from .batch import FormationBatch
+from .config import EnvConfig
+from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
 from .rendering_env import RenderMixin
 
 

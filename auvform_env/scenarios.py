@@ -163,13 +163,55 @@ def _start(path: Path):
     return float(x), float(y), float(phi)
 
 
+def place_followers(leader0, slots, offsets, headings=None, a: float = 0.5, decimals: int | None = None) -> tuple:
+    """Start states of followers at rest whose control points C_i sit ``offsets`` (m, earth frame) off their
+    slots at t = 0, for a leader starting at ``leader0`` (x, y, phi, ...).
+
+    ``slots``: Slot records; ``offsets``: one (dx, dy) per slot; ``headings``: one phi_i per slot (rad;
+    default the leader's heading); ``a``: the P-C distance of Gains (m). The reference point is placed
+    a behind C_i. ``decimals`` rounds positions (the registry's scenarios are written to 0.1 mm).
+    Returns a tuple of (x, y, phi, 0, 0, 0), ready for ``Scenario.followers0``.
+    """
+    from .formation import slot_points
+
+    slots = tuple(slots)
+    offsets = np.asarray(offsets, dtype=float)
+    if offsets.shape != (len(slots), 2) or not np.isfinite(offsets).all():
+        raise ValueError(f"place_followers: offsets must be one finite (dx, dy) per slot ({len(slots)}), "
+                         f"got shape {offsets.shape}")  # fmt: skip
+    x, y, phi = (float(v) for v in leader0[:3])
+    headings = [phi] * len(slots) if headings is None else [float(h) for h in headings]
+    if len(headings) != len(slots) or not all(math.isfinite(h) for h in headings):
+        raise ValueError(f"place_followers: headings must be one finite angle per slot ({len(slots)}), got {headings}")
+    pts = slot_points(x, y, phi, [[sl.rho_d, sl.phibar, sl.kappa, sl.omega_s] for sl in slots], 0.0)
+    out = []
+    for (sx, sy), (ox, oy), hd in zip(pts, offsets, headings):
+        px, py = float(sx) + ox - a * math.cos(hd), float(sy) + oy - a * math.sin(hd)
+        if decimals is not None:
+            px, py = round(px, decimals), round(py, decimals)
+        out.append((px, py, hd, 0.0, 0.0, 0.0))
+    return tuple(out)
+
+
+def perturb_start(scenario: Scenario, seed: int, radius: float, heading: float = 0.2) -> Scenario:
+    """The scenario with every follower's start moved uniformly within a disk of ``radius`` (m) and its
+    heading by up to +-``heading`` (rad), drawn from ``seed``: seeds give different, paired episodes of any
+    scenario (registered, from a file or built in Python). ``radius`` = 0 returns the scenario unchanged."""
+    if isinstance(radius, bool) or not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius >= 0):
+        raise ValueError(f"perturb_start: radius must be a finite number >= 0 (m), got {radius!r}")
+    if radius == 0:
+        return scenario
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA11F]))
+    fol = []
+    for f in scenario.followers0:
+        r, ang = radius * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+        fol.append((f[0] + r * math.cos(ang), f[1] + r * math.sin(ang), f[2] + rng.uniform(-heading, heading), *f[3:]))
+    return scenario.with_options(followers0=tuple(fol))
+
+
 def _follower_at(leader, slot: Slot, offset, heading, a=0.5):
     """A follower at rest whose control point C_i sits ``offset`` (m, earth frame) off its slot."""
-    x, y, phi = leader[:3]
-    ang = slot.phibar - slot.kappa * phi + phi
-    cx = x + slot.rho_d * math.cos(ang) + offset[0]
-    cy = y + slot.rho_d * math.sin(ang) + offset[1]
-    return (round(cx - a * math.cos(heading), 4), round(cy - a * math.sin(heading), 4), heading, 0.0, 0.0, 0.0)
+    return place_followers(leader, (slot,), (offset,), (heading,), a, decimals=4)[0]
 
 
 def _rest(x, y, phi):
@@ -347,6 +389,8 @@ __all__ = [
     "SCENARIOS",
     "PAPER_SCENARIOS",
     "get_scenario",
+    "place_followers",
+    "perturb_start",
     "COEFF_NAMES",
     "RadialPath",
 ]

@@ -44,7 +44,7 @@ class Trajectory:
 
     def slot_points(self) -> np.ndarray:
         """(T, N, 2) desired control points C_i^d of the followers (for drawing)."""
+        from .formation import slot_points
+
         x, y, phi = (self.poses[:, 0, k][:, None] for k in range(3))
-        rho, bar, kap, om = (self.slots[:, k][None, :] for k in range(4))
-        ang = bar + om * self.t[:, None] - kap * phi + phi
-        return np.stack([x + rho * np.cos(ang), y + rho * np.sin(ang)], axis=-1)
+        return slot_points(x, y, phi, self.slots[None], self.t[:, None])

@@ -25,34 +25,16 @@ from .control import (
     velocity_loop,
 )
 from .dynamics import BLOWUP, body_accel, bounded, kinematics, rk4_combine, rk4_stage
-from .references import radial_reference
+from .references import path_reference
 
 N_AUX = 10  # per vehicle: V_c (3), F (3), error (3), Lyapunov value (1)
 MODE_VELOCITY, MODE_FORCE = 0, 1
-# gains vector: k1, k2, k3 (Eq. 9), K1, K2, K3 (Eq. 16), gamma1-3 (Eq. 27), a, and the leader's
-# heading-recovery threshold on cos e3 (0 = off, the paper's law everywhere).
-RECOVERY_COS = 0.2  # engage below cos e3 = 0.2 (|e3| > 1.37 rad); Section 6 runs peak at 1.25 rad
-RECOVERY_GAIN = 1.0  # 1/s
+RECOVERY_GAIN = 1.0  # 1/s, the leader's heading recovery (threshold: pack.GainsRec.recovery_cos)
 # Windows switch the plant discontinuously. An RK4 step must see the inputs of its own interval, so
 # its first and last stages read them 1 ns inside it: a window edge on a step boundary is then
 # integrated exactly (the step before sees none of it, the step after all of it), whatever the
 # rounding of t. An edge strictly inside a step is integrated to first order.
 EDGE_TOL = 1e-9  # s
-
-
-def gains_vector(g, leader_recovery: bool) -> np.ndarray:
-    """The kernels' gains vector from a :class:`~auvform_env.params.Gains`."""
-    return np.array([*g.k, *g.K, *g.gamma, g.a, RECOVERY_COS if leader_recovery else 0.0], dtype=float)
-
-
-@jitable  # not inlined: numba's parfor analysis trips on an inlined tuple of tuples in prange kernels
-def kernel_params(gains_a, c_a, fmax_a, vmax_a):
-    """The kernels' parameter arrays as tuples (registers, no array views in the inner loops): the gains
-    vector (11), the nominal Eq. 2 coefficients (9), the force and the command limits (3 each)."""
-    gains = (gains_a[0], gains_a[1], gains_a[2], gains_a[3], gains_a[4], gains_a[5], gains_a[6], gains_a[7],
-             gains_a[8], gains_a[9], gains_a[10])  # fmt: skip
-    c_nom = (c_a[0], c_a[1], c_a[2], c_a[3], c_a[4], c_a[5], c_a[6], c_a[7], c_a[8])
-    return gains, c_nom, (fmax_a[0], fmax_a[1], fmax_a[2]), (vmax_a[0], vmax_a[1], vmax_a[2])
 
 
 @inlined
@@ -99,7 +81,7 @@ def command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c, fmax, vmax):
     vc, dvc = saturate(vc, dvc, vmax[1])
     rc, drc = saturate(rc, drc, vmax[2])
     fu, fv, tr = velocity_loop(
-        u, v, r, uc, vc, rc, duc, dvc, drc, gains[3], gains[4], gains[5],
+        u, v, r, uc, vc, rc, duc, dvc, drc, gains.K1, gains.K2, gains.K3,
         c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8],
     )  # fmt: skip
     return (
@@ -119,7 +101,7 @@ def vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c, cur):
 
 
 @inlined
-def leader_rates(s, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
+def leader_rates(s, ref, gains, c_nom, c_pl, fd, cur, fmax, vmax):
     """The scripted leader: Eqs. 5, 7, 9-10 (corrected) and 16 with the exact V_c', then Eqs. 1-2.
 
     ref = (x_d, y_d, phi_d, u_d, r_d, u_d', r_d'). Returns the leader's rates (x', y', phi', u',
@@ -130,11 +112,11 @@ def leader_rates(s, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
     x, yl, phi, u, v, r = s[0], s[1], s[2], s[3], s[4], s[5]
     e1, e2, e3 = tracking_error(x, yl, phi, ref[0], ref[1], ref[2])
     de1, de2, de3 = tracking_error_rate(e1, e2, e3, u, v, r, ref[3], ref[4])
-    if gains[10] > 0.0 and np.cos(e3) < gains[10]:
+    if gains.recovery_cos > 0.0 and np.cos(e3) < gains.recovery_cos:
         uc, vc, rc, duc, dvc, drc = leader_recovery_law(e3, de3, ref[4], ref[6], RECOVERY_GAIN)
     else:
         uc, vc, rc, duc, dvc, drc = leader_kinematic_law(
-            e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], gains[0], gains[1], gains[2], rmap
+            e1, e2, e3, de1, de2, de3, ref[3], ref[4], ref[5], ref[6], gains.k1, gains.k2, gains.k3, gains.rmap
         )
     uc, vc, rc, fu, fv, tr = command_force(u, v, r, uc, vc, rc, duc, dvc, drc, gains, c_nom, fmax, vmax)
     xd, yd, pd, du, dv, dr = vehicle_rates(phi, u, v, r, fu, fv, tr, fd, c_pl, cur)
@@ -149,13 +131,13 @@ def leader_record(aux, x, yl, ref, out, gains):
     aux[0, 6] = x - ref[0]
     aux[0, 7] = yl - ref[1]
     aux[0, 8] = e3
-    aux[0, 9] = 0.5 * (gains[0] * e1 * e1 + gains[1] * e2 * e2 + gains[2] * np.tan(e3) ** 2)
+    aux[0, 9] = 0.5 * (gains.k1 * e1 * e1 + gains.k2 * e2 * e2 + gains.k3 * np.tan(e3) ** 2)
 
 
 @jitable
-def leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax):
+def leader_rhs(y, dy, aux, ref, gains, c_nom, c_pl, fd, cur, fmax, vmax):
     """:func:`leader_rates` on a flat state: rates to dy[0:6], V_c, F, error and U1 to aux[0]."""
-    out = leader_rates((y[0], y[1], y[2], y[3], y[4], y[5]), ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
+    out = leader_rates((y[0], y[1], y[2], y[3], y[4], y[5]), ref, gains, c_nom, c_pl, fd, cur, fmax, vmax)
     dy[0], dy[1], dy[2], dy[3], dy[4], dy[5] = out[0], out[1], out[2], out[3], out[4], out[5]
     leader_record(aux, y[0], y[1], ref, out, gains)
 
@@ -178,7 +160,7 @@ def follower_rates(phi, u, v, r, hold, mode, gains, c_nom, c_pl, fd, cur, fmax):
     Returns the rates (x', y', phi', u', v', r') and the applied force (F_u, F_v, tau_r).
     """
     fu, fv, tr = velocity_loop(
-        u, v, r, hold[0], hold[1], hold[2], 0.0, 0.0, 0.0, gains[3], gains[4], gains[5],
+        u, v, r, hold[0], hold[1], hold[2], 0.0, 0.0, 0.0, gains.K1, gains.K2, gains.K3,
         c_nom[0], c_nom[1], c_nom[2], c_nom[3], c_nom[4], c_nom[5], c_nom[6], c_nom[7], c_nom[8],
     )  # fmt: skip
     if mode != 0:  # force mode: the held (already clipped) force; no branch-local names, for numba's inliner
@@ -191,48 +173,44 @@ def follower_rates(phi, u, v, r, hold, mode, gains, c_nom, c_pl, fd, cur, fmax):
 
 
 @inlined
-def reference_at(t, b, k, path_params, ref_table):
-    """Reference of env b at t: analytic for a radial path, else row k of its precomputed table."""
-    if path_params[b, 0] == path_params[b, 0]:  # not NaN: a RadialPath
-        return radial_reference(
-            t, path_params[b, 0], path_params[b, 1], path_params[b, 2], path_params[b, 3], path_params[b, 4],
-            path_params[b, 5],
-        )  # fmt: skip
-    r = ref_table[b, k]
-    return r[0], r[1], r[2], r[3], r[4], r[5], r[6]
+def reference_at(t, b, world):
+    """Reference of env b at t from its compiled path (pack.WorldRec)."""
+    row = world.path_row[b]
+    return path_reference(t, world.path_kind[b], world.path_params[b], world.pp_breaks[row], world.pp_coefs[row],
+                          world.pp_n[row])  # fmt: skip
 
 
-def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin, dwin, cur_a, fmax_a, vmax_a,
-             h, substeps, aux_out, ok, n_chunks):  # fmt: skip
+def _advance(y, t, u_in, world, gains, plant, limits, mode, h, substeps, aux_out, ok, n_chunks):
     """Integrate B environments over ``substeps`` RK4 steps of ``h`` with held inputs u_in (B, N, 3).
 
-    y (B, 6 + 6N) in place; t (B,) start times; path_params (B, 6) RadialPath parameters (NaN
-    rows use ref_table (B, 2 substeps + 1, 7), the reference every h/2 from t); aux_out
-    (B, N + 1, 10) receives commands/forces at the start of the period; ok[b] is set False on
-    numerical blow-up (non-finite or |state| > 1e6).
+    y (B, 6 + 6N) in place; t (B,) start times; world, gains, plant, limits: the records of
+    :mod:`auvform_env.pack`; mode MODE_VELOCITY or MODE_FORCE; aux_out (B, N + 1, 10) receives
+    commands/forces at the start of the period; ok[b] is set False on numerical blow-up
+    (non-finite or |state| > 1e6).
 
     Under a zero-order hold the vehicles are decoupled: the leader's autopilot reads only the
     path, and a follower's Eq. 16 loop only its own state and held command. Classic RK4 on the
     coupled state is therefore exactly RK4 on each vehicle on its own, which is how it is done
     here: one vehicle at a time, its state in registers (scalars and tuples, no array traffic),
-    with the plant coefficients and disturbance at the stage times computed once per env.
+    with the reference, plant coefficients and disturbance at the stage times computed once per env.
     Environments are independent and split into ``n_chunks`` contiguous chunks, each with its
     own scratch, run in parallel by :data:`advance_parallel` (results identical for any chunking).
     """
     nb = y.shape[0]
     n = u_in.shape[1]
-    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
+    c_nom, fmax, vmax = plant, limits.force, limits.speed
+    pwin, dwin, cur_a = world.pwin, world.dwin, world.cur
     size = (nb + n_chunks - 1) // n_chunks
     nt = 2 * substeps + 1  # stage times t + i h/2
     for chunk in prange(n_chunks):
         refs = np.empty((nt, 7))  # the reference at every stage time
         # per substep and stage time (start, middle, end; EDGE_TOL inside): plant coefficients (9), disturbance (3)
-        plant = np.empty((substeps, 3, 12))
+        stage = np.empty((substeps, 3, 12))
         for b in range(chunk * size, min(nb, (chunk + 1) * size)):
             good = True
             cur = (cur_a[b, 0], cur_a[b, 1])
             for i in range(nt):
-                rq = reference_at(t[b] + i * (0.5 * h), b, i, path_params, ref_table)
+                rq = reference_at(t[b] + i * (0.5 * h), b, world)
                 for q in range(7):
                     refs[i, q] = rq[q]
             for k in range(substeps):
@@ -242,16 +220,16 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
                     cq = plant_coefficients(tq, c_nom, pwin, b)
                     fq = disturbance_force(tq, dwin, b)
                     for i in range(9):
-                        plant[k, q, i] = cq[i]
-                    plant[k, q, 9], plant[k, q, 10], plant[k, q, 11] = fq[0], fq[1], fq[2]
+                        stage[k, q, i] = cq[i]
+                    stage[k, q, 9], stage[k, q, 10], stage[k, q, 11] = fq[0], fq[1], fq[2]
             # the leader; RK4 stage st is evaluated at s + w k_(st-1), time index 2k + (st + 1) // 2
             s = (y[b, 0], y[b, 1], y[b, 2], y[b, 3], y[b, 4], y[b, 5])
             for k in range(substeps):
                 kp = acc = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                 for st in range(4):
                     q = (st + 1) // 2  # 0, 1, 1, 2: start, middle, middle, end
-                    o = leader_rates(rk4_stage(s, kp, 0.5 * h * q), _ref(refs, 2 * k + q), gains, rmap, c_nom,
-                                     _coef(plant, k, q), _dist(plant, k, q), cur, fmax, vmax)  # fmt: skip
+                    o = leader_rates(rk4_stage(s, kp, 0.5 * h * q), _ref(refs, 2 * k + q), gains, c_nom,
+                                     _coef(stage, k, q), _dist(stage, k, q), cur, fmax, vmax)  # fmt: skip
                     if k == 0 and st == 0:
                         leader_record(aux_out[b], s[0], s[1], _ref(refs, 0), o, gains)
                     kp = (o[0], o[1], o[2], o[3], o[4], o[5])
@@ -267,8 +245,8 @@ def _advance(y, t, path_params, ref_table, u_in, mode, gains_a, rmap, c_a, pwin,
                 hold = held_input(u_in, b, j, mode, fmax, vmax)
                 s = (y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5])
                 for k in range(substeps):
-                    c0, ch, c1 = _coef(plant, k, 0), _coef(plant, k, 1), _coef(plant, k, 2)
-                    f0, fh, f1 = _dist(plant, k, 0), _dist(plant, k, 1), _dist(plant, k, 2)
+                    c0, ch, c1 = _coef(stage, k, 0), _coef(stage, k, 1), _coef(stage, k, 2)
+                    f0, fh, f1 = _dist(stage, k, 0), _dist(stage, k, 1), _dist(stage, k, 2)
                     o1 = follower_rates(s[2], s[3], s[4], s[5], hold, mode, gains, c_nom, c0, f0, cur, fmax)
                     if k == 0:
                         if mode == 0:
@@ -300,14 +278,14 @@ def _ref(refs, i):
 
 
 @inlined
-def _coef(plant, k, q):
-    p = plant[k, q]
+def _coef(stage, k, q):
+    p = stage[k, q]
     return p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8]
 
 
 @inlined
-def _dist(plant, k, q):
-    return plant[k, q, 9], plant[k, q, 10], plant[k, q, 11]
+def _dist(stage, k, q):
+    return stage[k, q, 9], stage[k, q, 10], stage[k, q, 11]
 
 
 advance = kernel(_advance)

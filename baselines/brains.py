@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from auvform_env.batch import EnvConfig
+from auvform_env.config import EnvConfig
 from auvform_env.control import velocity_loop
 from auvform_env.dynamics import wrap_angle
 from auvform_env.formation import leader_feedforward

@@ -24,14 +24,13 @@ from auvform_env.formation import (
     leader_feedforward,
     leader_feedforward_rate,
     slot,
+    u2,
 )
 from auvform_env.world import (
     EDGE_TOL,
     N_AUX,
     command_force,
     disturbance_force,
-    gains_vector,
-    kernel_params,
     leader_rhs,
     plant_coefficients,
     vehicle_rates,
@@ -41,15 +40,15 @@ from .lyapunov import follower_law, follower_law_rate
 
 
 @jitable
-def env_rhs(t, y, dy, aux, ref, slots, b, law, rmap, gains, c_nom, c_pl, fd, cur, fmax, vmax):
+def env_rhs(t, y, dy, aux, ref, slots, b, law, gains, c_nom, c_pl, fd, cur, fmax, vmax):
     """d/dt of one environment's flat state; fills ``aux`` with commands, forces, errors.
 
     ref: (x_d, y_d, phi_d, u_d, r_d, u_d', r_d') at t. slots[b] (N, 4): rho_d, phibar, kappa,
-    omega_s. c_nom / c_pl: controller / plant Eq. 2 coefficients (9-tuples). fd: disturbance
-    force (3-tuple) added to every vehicle's input. cur: steady current (2-tuple), earth frame.
+    omega_s. gains: pack.GainsRec. c_nom / c_pl: controller / plant Eq. 2 coefficients (9-tuples).
+    fd: disturbance force (3-tuple) added to every vehicle's input. cur: steady current (2-tuple).
     """
-    g1, g2, g3, a = gains[6], gains[7], gains[8], gains[9]
-    leader_rhs(y, dy, aux, ref, gains, rmap, c_nom, c_pl, fd, cur, fmax, vmax)
+    g1, g2, g3, a = gains.g1, gains.g2, gains.g3, gains.a
+    leader_rhs(y, dy, aux, ref, gains, c_nom, c_pl, fd, cur, fmax, vmax)
     x, yl, phi, u, v, r = y[0], y[1], y[2], y[3], y[4], y[5]
     du, dv, dr = dy[3], dy[4], dy[5]  # the leader's actual acceleration feeds V_c' (Eq. 16)
     for j in range(slots.shape[1]):
@@ -77,22 +76,22 @@ def env_rhs(t, y, dy, aux, ref, slots, b, law, rmap, gains, c_nom, c_pl, fd, cur
         aux[j + 1, 6] = ex
         aux[j + 1, 7] = ey
         aux[j + 1, 8] = ephi
-        aux[j + 1, 9] = 0.5 * (ex * ex + ey * ey) + a * g3 * ephi * ephi / (2.0 * g2)
+        aux[j + 1, 9] = u2(ex, ey, ephi, gains.w_phi)
 
 
 @kernel
-def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a,
-              t0, h, n_steps, rec_every, Y, AUX, div_t):  # fmt: skip
+def integrate(y0, ref, path_idx, world, law, gains, plant, limits, t0, h, n_steps, rec_every, Y, AUX, div_t):
     """Fixed-step RK4 of :func:`env_rhs` for B environments (compiled loop, no Python per step).
 
     y0 (B, S); ref (P, 2 n_steps + 1, 7) sampled every h/2 from t0; path_idx (B,) row of ref;
-    slots (B, N, 4); pwin (B, W, 11); dwin (B, W', 5); cur (B, 2). Records every
-    ``rec_every`` steps into Y (B, R, S) and AUX (B, R, N + 1, 10) (pre-filled with NaN by
-    the caller); div_t[b] is the time of numerical blow-up, or NaN.
+    world, gains, plant, limits: the records of :mod:`auvform_env.pack` (slots, windows, current
+    per env). Records every ``rec_every`` steps into Y (B, R, S) and AUX (B, R, N + 1, 10)
+    (pre-filled with NaN by the caller); div_t[b] is the time of numerical blow-up, or NaN.
     """
     nb, ns = y0.shape
+    slots, pwin, dwin, cur_a = world.slots, world.pwin, world.dwin, world.cur
     n = slots.shape[1]
-    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
+    c_nom, fmax, vmax = plant, limits.force, limits.speed
     k1 = np.empty(ns)
     k2 = np.empty(ns)
     k3 = np.empty(ns)
@@ -112,7 +111,7 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
             r0 = ref[p, 2 * k]
             ref0 = (r0[0], r0[1], r0[2], r0[3], r0[4], r0[5], r0[6])
             # window inputs read EDGE_TOL inside the step, as in the env (world.EDGE_TOL)
-            env_rhs(t, y, k1, aux, ref0, slots, b, law, rmap, gains, c_nom,
+            env_rhs(t, y, k1, aux, ref0, slots, b, law, gains, c_nom,
                     plant_coefficients(t + EDGE_TOL, c_nom, pwin, b), disturbance_force(t + EDGE_TOL, dwin, b), cur,
                     fmax, vmax)  # fmt: skip
             if k % rec_every == 0:
@@ -131,11 +130,11 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
             ch = plant_coefficients(th, c_nom, pwin, b)
             fdh = disturbance_force(th, dwin, b)
             rk4_point(yt, y, 0.5 * h, k1)
-            env_rhs(th, yt, k2, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
+            env_rhs(th, yt, k2, aux, refh, slots, b, law, gains, c_nom, ch, fdh, cur, fmax, vmax)
             rk4_point(yt, y, 0.5 * h, k2)
-            env_rhs(th, yt, k3, aux, refh, slots, b, law, rmap, gains, c_nom, ch, fdh, cur, fmax, vmax)
+            env_rhs(th, yt, k3, aux, refh, slots, b, law, gains, c_nom, ch, fdh, cur, fmax, vmax)
             rk4_point(yt, y, h, k3)
-            env_rhs(t1, yt, k4, aux, ref1, slots, b, law, rmap, gains, c_nom,
+            env_rhs(t1, yt, k4, aux, ref1, slots, b, law, gains, c_nom,
                     plant_coefficients(t1 - EDGE_TOL, c_nom, pwin, b), disturbance_force(t1 - EDGE_TOL, dwin, b), cur,
                     fmax, vmax)  # fmt: skip
             if not rk4_update(y, k1, k2, k3, k4, h, BLOWUP):
@@ -144,14 +143,14 @@ def integrate(y0, ref, path_idx, slots, law, rmap, gains_a, c_a, pwin, dwin, cur
 
 
 @kernel
-def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, cur_a, fmax_a, vmax_a):
+def _env_rhs_compiled(t, y, ref_a, world, law, gains, plant, limits):
     """:func:`env_rhs` of env 0 at (t, y), compiled, for scipy's solve_ivp."""
-    gains, c_nom, fmax, vmax = kernel_params(gains_a, c_a, fmax_a, vmax_a)
     ref = (ref_a[0], ref_a[1], ref_a[2], ref_a[3], ref_a[4], ref_a[5], ref_a[6])
     dy = np.empty_like(y)
-    aux = np.empty((slots.shape[1] + 1, N_AUX))
-    env_rhs(t, y, dy, aux, ref, slots, 0, law, rmap, gains, c_nom, plant_coefficients(t, c_nom, pwin, 0),
-            disturbance_force(t, dwin, 0), (cur_a[0, 0], cur_a[0, 1]), fmax, vmax)  # fmt: skip
+    aux = np.empty((world.slots.shape[1] + 1, N_AUX))
+    env_rhs(t, y, dy, aux, ref, world.slots, 0, law, gains, plant, plant_coefficients(t, plant, world.pwin, 0),
+            disturbance_force(t, world.dwin, 0), (world.cur[0, 0], world.cur[0, 1]), limits.force,
+            limits.speed)  # fmt: skip
     return dy
 
 
@@ -160,50 +159,18 @@ def _env_rhs_compiled(t, y, ref_a, slots, law, rmap, gains_a, c_a, pwin, dwin, c
 DEFAULT_H = 1e-3  # s; RK4 at 1e-2 s blows up in the start-from-rest transient (ERRATA)
 
 
-def _pack(scenarios, law: str, rmap: str, limits: str | None, leader_recovery: bool = False):
-    from auvform_env.control import RMAPS
-    from auvform_env.params import get_limits
+def _pack_closed_loop(scenarios, rmap: str, limits: str | None, leader_recovery: bool = False):
+    """:func:`auvform_env.pack.pack` of the scenarios, and the closed loop's initial state: each follower's
+    state is extended by its heading reference phi_i^d(0) = phi(0) (the leader's heading)."""
+    from auvform_env.pack import pack
 
-    from .lyapunov import law_code
-
-    if rmap not in RMAPS:
-        raise ValueError(f"rmap must be one of {sorted(RMAPS)}, got {rmap!r}")
+    p = pack(scenarios, rmap, limits, leader_recovery)
     n = scenarios[0].n_followers
-    if any(s.n_followers != n for s in scenarios):
-        raise ValueError("scenarios of one batch must have the same number of followers")
-    g = scenarios[0].gains
-    veh = scenarios[0].vehicle
-    lim = get_limits(scenarios[0].limits if limits is None else limits)
-    y0 = np.array(
-        [np.concatenate([s.leader0, *[np.r_[f, s.leader0[2]] for f in s.followers0]]) for s in scenarios],
-        dtype=float,
-    )
-    slots = np.array([[[sl.rho_d, sl.phibar, sl.kappa, sl.omega_s] for sl in s.slots] for s in scenarios])
-    w1 = max(1, max(len(s.param_changes) for s in scenarios))
-    w2 = max(1, max(len(s.disturbances) for s in scenarios))
-    pwin = np.zeros((len(scenarios), w1, 11))
-    pwin[:, :, 2:] = 1.0
-    dwin = np.zeros((len(scenarios), w2, 5))
-    for b, s in enumerate(scenarios):
-        for w, pc in enumerate(s.param_changes):
-            pwin[b, w] = pc.row()
-        for w, d in enumerate(s.disturbances):
-            dwin[b, w] = d.row()
-    cur = np.array([s.current for s in scenarios], dtype=float)
-    gains = gains_vector(g, leader_recovery)
-    return dict(
-        y0=y0,
-        slots=slots,
-        law=law_code(law),
-        rmap=RMAPS[rmap],
-        gains=gains,
-        c_nom=veh.coefficients(),
-        pwin=pwin,
-        dwin=dwin,
-        cur=cur,
-        fmax=lim.force_array().astype(float),
-        vmax=lim.speed_array().astype(float),
-    )
+    lead = p.y0[:, :6]
+    fol = p.y0[:, 6:].reshape(len(scenarios), n, 6)
+    y0 = np.concatenate([lead, np.concatenate([fol, np.repeat(lead[:, None, 2:3], n, axis=1)], -1).reshape(
+        len(scenarios), 7 * n)], axis=1)  # fmt: skip
+    return p, y0
 
 
 def simulate_batch(
@@ -233,7 +200,10 @@ def simulate_batch(
     if not duration > 0:
         raise ValueError(f"duration must be > 0 (s), got {duration!r}")
     n_steps = int(round(duration / h))
-    p = _pack(scenarios, law, rmap, limits, leader_recovery)
+    from .lyapunov import law_code
+
+    p, y0 = _pack_closed_loop(scenarios, rmap, limits, leader_recovery)
+    law_c = law_code(law)
     paths, path_idx = [], np.empty(len(scenarios), dtype=np.int64)
     for b, s in enumerate(scenarios):
         if s.path not in paths:
@@ -241,34 +211,13 @@ def simulate_batch(
         path_idx[b] = paths.index(s.path)
     tg = np.arange(2 * n_steps + 1) * (0.5 * h)
     ref = np.stack([pth.reference(tg) for pth in paths])
-    nb, ns = p["y0"].shape
-    n = p["slots"].shape[1]
+    nb, ns = y0.shape
+    n = scenarios[0].n_followers
     n_rec = n_steps // rec_every + 1
     Y = np.full((nb, n_rec, ns), np.nan)
     AUX = np.full((nb, n_rec, n + 1, N_AUX), np.nan)
     div_t = np.full(nb, np.nan)
-    integrate(
-        p["y0"],
-        ref,
-        path_idx,
-        p["slots"],
-        p["law"],
-        p["rmap"],
-        p["gains"],
-        p["c_nom"],
-        p["pwin"],
-        p["dwin"],
-        p["cur"],
-        p["fmax"],
-        p["vmax"],
-        0.0,
-        h,
-        n_steps,
-        rec_every,
-        Y,
-        AUX,
-        div_t,
-    )
+    integrate(y0, ref, path_idx, p.world, law_c, p.gains, p.plant, p.limits, 0.0, h, n_steps, rec_every, Y, AUX, div_t)
     t = np.arange(n_rec) * rec_every * h
     out = []
     for b, s in enumerate(scenarios):
@@ -285,7 +234,7 @@ def simulate_batch(
                 errors=AUX[b, :, :, 6:9],
                 lyapunov=AUX[b, :, :, 9],
                 ref=ref[path_idx[b], :: 2 * rec_every],
-                slots=p["slots"][b],
+                slots=p.world.slots[b].copy(),
                 a=s.gains.a,
                 diverged_time=None if np.isnan(div_t[b]) else float(div_t[b]),
                 info={
@@ -320,13 +269,14 @@ def simulate(
 
 def closed_loop_rhs(scenario, law="three-input", rmap="robust", limits=None):
     """f(t, y) of the same closed loop for scipy's ``solve_ivp`` (accuracy reference)."""
-    p = _pack([scenario], law, rmap, limits)
+    from .lyapunov import law_code
+
+    p, y0 = _pack_closed_loop([scenario], rmap, limits)
     path = scenario.path
+    law_c = law_code(law)
 
     def f(t, y):
-        return _env_rhs_compiled(
-            float(t), np.ascontiguousarray(y, dtype=float), path.reference(np.array(float(t))), p["slots"], p["law"],
-            p["rmap"], p["gains"], p["c_nom"], p["pwin"], p["dwin"], p["cur"], p["fmax"], p["vmax"],
-        )  # fmt: skip
+        return _env_rhs_compiled(float(t), np.ascontiguousarray(y, dtype=float), path.reference(np.array(float(t))),
+                                 p.world, law_c, p.gains, p.plant, p.limits)  # fmt: skip
 
-    return f, p["y0"][0].copy()
+    return f, y0[0].copy()

@@ -42,7 +42,8 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 import auvform_env  # noqa: E402
-from auvform_env.batch import EnvConfig, FormationBatch  # noqa: E402
+from auvform_env.batch import FormationBatch  # noqa: E402
+from auvform_env.config import EnvConfig  # noqa: E402
 from baselines.brains import LyapunovFollower  # noqa: E402
 
 

@@ -15,7 +15,8 @@ pytest.importorskip("stable_baselines3")
 from agents import evaluate as ev  # noqa: E402
 from agents.policy import NumpyPolicy, export_policy  # noqa: E402
 from agents.train import TrainConfig, build_env, residual_action, rollout_batch, train  # noqa: E402
-from auvform_env.batch import OBS_LAYOUT_VERSION, EnvConfig  # noqa: E402
+from auvform_env.config import EnvConfig  # noqa: E402
+from auvform_env.observe import OBS_LAYOUT_VERSION  # noqa: E402
 from baselines.brains import LyapunovFollower  # noqa: E402
 
 torch.set_num_threads(1)

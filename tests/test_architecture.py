@@ -54,7 +54,9 @@ def test_serial_and_parallel_kernels_have_distinct_cache_entries():
 def test_parallel_advance_equals_serial_advance():
     import numpy as np
 
-    from auvform_env.batch import EnvConfig, FormationBatch, RandomSpec
+    from auvform_env.batch import FormationBatch
+    from auvform_env.config import EnvConfig
+    from auvform_env.random_family import RandomSpec
     from auvform_env.world import advance, advance_parallel
 
     b = FormationBatch(EnvConfig(scenario="random", random=RandomSpec(n_followers=3)), 96)
@@ -63,8 +65,7 @@ def test_parallel_advance_equals_serial_advance():
     outs = []
     for fn, chunks in ((advance, 1), (advance_parallel, 2), (advance_parallel, 7)):
         y = b.y.copy()
-        fn(y, b.t, b.path_params, b._reference_table(), a, b.mode, b._gains, b._rmap, b._c_nom, b.pwin, b.dwin,
-           b.cur, b._fmax, b._vmax, b.h, 4, b.aux.copy(), b._ok.copy(), chunks)  # fmt: skip
+        fn(y, b.t, a, b.world, b.gains, b.plant, b.limits, b.mode, b.h, 4, b.aux.copy(), b._ok.copy(), chunks)
         outs.append(y)
     assert np.array_equal(outs[0], outs[1]) and np.array_equal(outs[0], outs[2])
 

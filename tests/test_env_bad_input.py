@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import auvform_env
-from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
 from auvform_env.gym_env import AUVFormationEnv, AUVFormationVectorEnv
 from auvform_env.scenarios import SCENARIOS
 

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import auvform_env
-from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
 from baselines.brains import LyapunovFollower
 
 STEPS = 1000

@@ -12,9 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
 from auvform_env.dynamics import rk4_step
-from auvform_env.references import LinePath
+from auvform_env.references import PATH_LISSAJOUS, PATH_PPOLY, LinePath, LissajousPath, WaypointPath, ellipse
 from auvform_env.scenarios import get_scenario
 from auvform_env.world import (
     advance,
@@ -29,26 +30,25 @@ from auvform_env.world import (
 
 
 def _args(bt, u_in):
-    return (bt.y, bt.t, bt.path_params, bt._reference_table(), u_in, bt.mode, bt._gains, bt._rmap, bt._c_nom,
-            bt.pwin, bt.dwin, bt.cur, bt._fmax, bt._vmax, bt.h, bt.config.substeps, bt.aux, bt._ok)  # fmt: skip
+    return (bt.y, bt.t, u_in, bt.world, bt.gains, bt.plant, bt.limits, bt.mode, bt.h, bt.config.substeps, bt.aux,
+            bt._ok)  # fmt: skip
 
 
 def python_period(bt, u_in):
     """One control period of every env by rk4_step on the coupled (6 + 6N) state, in plain Python."""
-    y, t, pp, table = bt.y.copy(), bt.t, bt.path_params, bt._reference_table()
-    g, c_nom = tuple(bt._gains), tuple(bt._c_nom)
-    fmax, vmax, h = tuple(bt._fmax), tuple(bt._vmax), bt.h
+    y, t, w = bt.y.copy(), bt.t, bt.world
+    g, c_nom = bt.gains, bt.plant
+    fmax, vmax, h = bt.limits.force, bt.limits.speed, bt.h
     for b in range(y.shape[0]):
-        cur = tuple(bt.cur[b])
+        cur = tuple(w.cur[b])
         holds = [held_input(u_in, b, j, bt.mode, fmax, vmax) for j in range(bt.n)]
 
         def rhs(tt, state, b=b, cur=cur, holds=holds):
-            i = int(round((tt - t[b]) / (0.5 * h)))  # stage-time index into the reference table
-            ref = reference_at(tt, b, i, pp, table)
-            c = plant_coefficients(tt, c_nom, bt.pwin, b)
-            fd = disturbance_force(tt, bt.dwin, b)
+            ref = reference_at(tt, b, w)
+            c = plant_coefficients(tt, c_nom, w.pwin, b)
+            fd = disturbance_force(tt, w.dwin, b)
             d = np.empty_like(state)
-            d[:6] = leader_rates(tuple(state[:6]), ref, g, bt._rmap, c_nom, c, fd, cur, fmax, vmax)[:6]
+            d[:6] = leader_rates(tuple(state[:6]), ref, g, c_nom, c, fd, cur, fmax, vmax)[:6]
             for j, hold in enumerate(holds):
                 o = 6 + 6 * j
                 d[o : o + 6] = follower_rates(*state[o + 2 : o + 6], hold, bt.mode, g, c_nom, c, fd, cur, fmax)[:6]
@@ -82,11 +82,14 @@ def test_advance_equals_plain_rk4(scenario, mode, limits):
         np.testing.assert_allclose(bt.y, want, rtol=1e-12, atol=1e-12)
 
 
-def test_advance_table_path_equals_plain_rk4():
-    """A non-radial path takes the reference from the per-period table."""
-    s = get_scenario("F1").with_options(path=LinePath(x0=0.0, y0=0.0, heading=0.3, speed=1.0))
+@pytest.mark.parametrize("path", [LinePath(x0=0.0, y0=0.0, heading=0.3, speed=1.0),
+                                  WaypointPath(((0, 0), (8, 1), (14, 6), (15, 14)), speed=1.2), ellipse()])
+def test_advance_compiled_path_equals_plain_rk4(path):
+    """Line and waypoint paths run as piecewise quintics in the kernel, the ellipse in closed form."""
+    s = get_scenario("F1").with_options(path=path)
     bt = _batch(s, "velocity", "realistic", substeps=3, B=3)
-    assert np.isnan(bt.path_params[:, 0]).all()
+    assert (bt.world.path_kind == (PATH_LISSAJOUS if isinstance(path, LissajousPath) else PATH_PPOLY)).all()
+    bt.t[:] = [0.0, 3.3, 11.0]
     u_in = np.random.default_rng(1).uniform(-1, 1, (3, bt.n, 3)) * bt._scale
     want = python_period(bt, u_in)
     advance(*_args(bt, u_in), 1)
@@ -148,7 +151,7 @@ def _slot_points(s):
 def test_random_family_geometry(n):
     """Slots keep min_slot_gap from each other and the leader; followers start offset_range from their
     slots, clear of the vehicles placed before them; the leader within leader_offset_range of the path."""
-    from auvform_env.batch import RandomSpec, random_scenario
+    from auvform_env.random_family import RandomSpec, random_scenario
 
     spec = RandomSpec(n_followers=n)
     for seed in range(40):
@@ -173,7 +176,7 @@ def test_random_family_geometry(n):
 
 
 def test_random_family_windows_on_grid_and_options_honoured():
-    from auvform_env.batch import RandomSpec, random_scenario
+    from auvform_env.random_family import RandomSpec, random_scenario
 
     spec = RandomSpec(disturbance_prob=1.0, mass_change_prob=1.0, paths=("circle",), current_max=0.1)
     for seed in range(30):

@@ -7,7 +7,6 @@ code was reorganised (one packing of scenarios, compiled paths, batch.py split).
 import pathlib
 
 import numpy as np
-
 from fingerprint import records
 
 REFERENCE = pathlib.Path(__file__).parent / "data" / "fingerprint_e66f757.npz"
@@ -28,4 +27,4 @@ def test_default_behaviour_equals_main_e66f757():
         err = np.nanmax(np.abs(a - b)) if np.isfinite(b).any() else 0.0
         if not same_nan or err > 1e-12 * max(scale, 1e-300):
             bad.append(f"{k}: max |diff| {err:.3g} (scale {scale:.3g})")
-    assert not bad, "\n".join(bad[:20])
+    assert not bad, f"{len(bad)} of {len(ref.files)} records differ:\n" + "\n".join(bad[:40])

@@ -3,7 +3,8 @@
 import numpy as np
 
 import auvform_env
-from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
 from baselines.brains import LyapunovFollower
 from baselines.closed_loop import simulate
 

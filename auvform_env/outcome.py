@@ -1,0 +1,74 @@
+"""Reward (Eq. 24), the Lyapunov value U2 (Eq. 30) and the ends of an episode, from the true state.
+
+Reward per follower: -(e_x^2 + e_y^2) - c_phi e_phi^2 - c_u |a|^2 with e the true Eq. 24 error at
+the observation's precision (float32, clipped to +-50 m, +-pi: the values the ideal observation of
+layout 1 holds, so rewards do not depend on what a follower senses; e_x^2 + e_y^2 is summed in
+float32, as release 0.1.0 did), and -lost_bound^2 on numerical blow-up. Ends: numerical (blow-up or
+non-finite state), formation lost (a follower's |e_xy| above lost_bound), collision (two vehicles
+closer than safety_radius); truncated at the step limit.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ._jit import kernel
+from .formation import u2
+
+
+class RewardRec(NamedTuple):
+    c_phi: float  # weight of e_phi^2
+    c_u: float  # weight of |a|^2
+    w_phi: float  # weight of e_phi^2 in U2 (Eq. 30): a gamma3 / (2 gamma2)
+    lost_bound: float  # m
+    safety_radius: float  # m
+    e_lo: tuple  # np.float32 clip bounds of (e_x, e_y, e_phi), as in the observation
+    e_hi: tuple
+
+
+class Outcome(NamedTuple):
+    """Per-step outputs of :func:`outcome` (B envs x N followers)."""
+
+    r_pos: np.ndarray  # (B, N)
+    r_phi: np.ndarray
+    r_act: np.ndarray
+    u2: np.ndarray
+    reward: np.ndarray
+    numerical: np.ndarray  # (B,) bool
+    lost: np.ndarray
+    collision: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+
+def outcome_buffers(num_envs: int, n: int) -> Outcome:
+    f = [np.empty((num_envs, n)) for _ in range(5)]
+    return Outcome(*f, *(np.empty(num_envs, dtype=bool) for _ in range(5)))
+
+
+@kernel
+def outcome(errors, act, pos_err, min_sep, ok, finite, steps, max_steps, w, out, done):
+    """Reward terms, U2 and episode ends of one step (module docstring); done[b] |= terminated | truncated."""
+    for b in range(errors.shape[0]):
+        num = not (ok[b] and finite[b])
+        far = False
+        for j in range(errors.shape[1]):
+            # single precision, as the observation: e_x^2 + e_y^2 is a float32 sum (bit-identical to 0.1.0)
+            ex = min(max(np.float32(errors[b, j, 0]), w.e_lo[0]), w.e_hi[0])
+            ey = min(max(np.float32(errors[b, j, 1]), w.e_lo[1]), w.e_hi[1])
+            ephi = min(max(np.float32(errors[b, j, 2]), w.e_lo[2]), w.e_hi[2])
+            out.r_pos[b, j] = -(ex * ex + ey * ey)
+            out.r_phi[b, j] = -w.c_phi * ephi * ephi
+            out.r_act[b, j] = -w.c_u * (act[b, j, 0] ** 2 + act[b, j, 1] ** 2 + act[b, j, 2] ** 2)
+            out.u2[b, j] = u2(ex, ey, ephi, w.w_phi)
+            lb = w.lost_bound
+            out.reward[b, j] = -(lb * lb) if num else out.r_pos[b, j] + out.r_phi[b, j] + out.r_act[b, j]
+            far = far or pos_err[b, j] > w.lost_bound
+        out.numerical[b] = num
+        out.lost[b] = far and not num
+        out.collision[b] = min_sep[b] < w.safety_radius and not num
+        out.terminated[b] = num or out.lost[b] or out.collision[b]
+        out.truncated[b] = steps[b] >= max_steps[b] and not out.terminated[b]
+        done[b] = done[b] or out.terminated[b] or out.truncated[b]

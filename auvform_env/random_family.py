@@ -1,0 +1,177 @@
+"""The ``random`` scenario family, beside the registered scenarios: every draw from the generator seeded at reset.
+
+A draw fixes a whole :class:`~auvform_env.scenarios.Scenario`: a path from the :data:`~auvform_env.references.PATHS`
+registry (``RandomSpec.paths``, the paper's four by default), the slots, the start poses, and optionally a
+disturbance window, a plant mass window and a steady current.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._jit import kernel
+from .params import Gains, VehicleParams
+from .references import PAPER_PATHS, PATHS
+from .scenarios import Disturbance, ParamChange, Scenario, Slot
+
+
+@dataclass(frozen=True)
+class RandomSpec:
+    """The ``random`` scenario family: every field is drawn from the generator seeded at reset."""
+
+    n_followers: int = 3  # followers per scenario
+    rho_range: tuple = (1.5, 4.0)  # slot distance (m)
+    min_slot_gap: float = 1.2  # minimum distance between slots and from the leader (m)
+    offset_range: tuple = (0.5, 4.0)  # initial distance of C_i from its slot (m)
+    leader_offset_range: tuple = (0.0, 2.0)  # initial distance of the leader from the path start (m)
+    paths: tuple = PAPER_PATHS  # names in references.PATHS
+    time_varying_prob: float = 0.1  # probability that the slots are earth-fixed (Formation 3 style)
+    disturbance_prob: float = 0.2  # probability of a force window
+    disturbance_max: float = 1500.0  # N / N m per axis
+    current_max: float = 0.2  # m/s
+    mass_change_prob: float = 0.2  # probability of a plant mass window
+    mass_factor_range: tuple = (0.5, 4.0)
+    duration: float = 30.0  # s
+
+    def __post_init__(self):
+        if not (isinstance(self.n_followers, int) and 1 <= self.n_followers <= 64):
+            raise ValueError(f"RandomSpec.n_followers must be an int in [1, 64], got {self.n_followers!r}")
+        for p in self.paths:
+            if p not in PATHS:
+                raise ValueError(f"RandomSpec.paths entries must be in {sorted(PATHS)}, got {p!r}")
+        if not (0 < self.rho_range[0] <= self.rho_range[1]):
+            raise ValueError(f"RandomSpec.rho_range must satisfy 0 < lo <= hi, got {self.rho_range!r}")
+
+
+
+
+def _ring_slots(rng, n, r0, gap):
+    """n slots on concentric rings from radius r0, neighbours at least ``gap`` apart (random rotation).
+
+    The fallback when rejection sampling finds no layout inside rho_range (many followers).
+    """
+    rho, bear = [], []
+    r = r0
+    while len(rho) < n:
+        m = max(1, int(math.pi / math.asin(min(1.0, gap / (2.0 * r)))))
+        k = min(m, n - len(rho))
+        rot = rng.uniform(-math.pi, math.pi)
+        rho += [r] * k
+        bear += list(rot + 2.0 * math.pi * np.arange(k) / m)
+        r += gap
+    return np.array(rho), np.array(bear)
+
+
+def _on_grid(t, grid=0.01):
+    """t rounded to the 10 ms grid of the default RK4 step: a window edge between stage times is
+    integrated to first order only (a step input seen by some stages of a step and not others)."""
+    return round(t / grid) * grid
+
+
+SLOT_TRIES, PLACE_TRIES = 30, 100  # candidate slot layouts; candidate start poses per follower
+
+
+@kernel
+def _first_layout(rho, bear, gap):
+    """Index of the first candidate layout (rows of rho, bear) whose slots keep ``gap`` from each other
+    and from the leader, or -1."""
+    g2 = gap * gap
+    n = rho.shape[1]
+    x, y = np.empty(n), np.empty(n)
+    for k in range(rho.shape[0]):
+        ok = True
+        for i in range(n):
+            x[i], y[i] = rho[k, i] * np.cos(bear[k, i]), rho[k, i] * np.sin(bear[k, i])
+            ok = ok and rho[k, i] >= gap
+            for j in range(i):
+                ok = ok and (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 >= g2
+            if not ok:
+                break
+        if ok:
+            return k
+    return -1
+
+
+@kernel
+def _place_followers(lead, slot_x, slot_y, tries, gap, out):
+    """Start poses out[j] = (x, y, phi): follower j's control point at its slot plus the offset of its
+    first candidate (distance, direction, heading) whose reference point keeps ``gap`` from the leader
+    and the followers placed before it (the last candidate if none does)."""
+    for j in range(tries.shape[0]):
+        for t in range(tries.shape[1]):
+            d, a, hd = tries[j, t, 0], tries[j, t, 1], tries[j, t, 2]
+            px = slot_x[j] + d * np.cos(a) - 0.5 * np.cos(hd)
+            py = slot_y[j] + d * np.sin(a) - 0.5 * np.sin(hd)
+            ok = np.hypot(px - lead[0], py - lead[1]) > gap
+            for i in range(j):
+                ok = ok and np.hypot(px - out[i, 0], py - out[i, 1]) > gap
+            if ok or t == tries.shape[1] - 1:
+                out[j, 0], out[j, 1], out[j, 2] = px, py, hd
+                break
+
+
+def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
+    """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass).
+
+    Slots: the first of SLOT_TRIES uniform layouts (rho in rho_range, any bearing) that keeps
+    min_slot_gap, else rings (_ring_slots). Followers start a uniform offset_range distance from
+    their slots (first of PLACE_TRIES candidates clear of the vehicles already placed), headed
+    within 0.5 rad of the leader. Candidates are drawn in bulk: a reset costs tens of microseconds.
+    """
+    path, start = _path_and_start(spec.paths[rng.integers(len(spec.paths))])
+    n = spec.n_followers
+    rho = rng.uniform(*spec.rho_range, size=(SLOT_TRIES, n))
+    bear = rng.uniform(-math.pi, math.pi, size=(SLOT_TRIES, n))
+    k = _first_layout(rho, bear, float(spec.min_slot_gap))
+    if k >= 0:
+        rho, bear = rho[k], bear[k]
+    else:
+        rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], spec.min_slot_gap), spec.min_slot_gap)
+    kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
+    slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
+    x0, y0, p0 = start
+    d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
+    lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
+    ang = bear + (1.0 - kappa) * lead[2]
+    lo, hi = spec.offset_range
+    u = rng.random((n, PLACE_TRIES, 3))
+    tries = np.stack([lo + (hi - lo) * u[..., 0], math.pi * (2.0 * u[..., 1] - 1.0), lead[2] + u[..., 2] - 0.5], -1)
+    poses = np.empty((n, 3))
+    _place_followers(np.array(lead[:2]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), tries,
+                     float(spec.min_slot_gap), poses)  # fmt: skip
+    fol = [(float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0) for p in poses]
+    dist = ()
+    if rng.random() < spec.disturbance_prob:
+        t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
+        t1 = _on_grid(t0 + rng.uniform(1.0, 5.0))
+        dist = (Disturbance(t0, t1, tuple(rng.uniform(-1, 1, 3) * spec.disturbance_max)),)
+    pch = ()
+    if rng.random() < spec.mass_change_prob:
+        t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
+        f = rng.uniform(*spec.mass_factor_range)
+        pch = (ParamChange(t0, _on_grid(t0 + rng.uniform(2.0, 10.0)), (("m11", f), ("m22", f), ("m33", f))),)
+    cur_a = rng.uniform(-math.pi, math.pi)
+    cur = rng.uniform(0, spec.current_max)
+    return Scenario(
+        "random", "random formation", path, slots, lead, tuple(fol), duration=spec.duration, disturbances=dist,
+        param_changes=pch, current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits,
+        vehicle=_VEHICLE, gains=_GAINS,
+    )  # fmt: skip
+
+
+_VEHICLE, _GAINS = VehicleParams(), Gains()  # shared by every random scenario (a reset builds no new ones)
+
+
+@functools.cache
+def _path_and_start(name):
+    """The named path and its reference pose (x_d, y_d, phi_d) at t = 0."""
+    from .references import get_path
+
+    path = get_path(name)
+    return path, tuple(float(v) for v in path.reference(np.array(0.0))[:3])
+
+
