@@ -2,8 +2,8 @@
 
 ::
 
-    auvform scenarios [--json]
-    auvform simulate NAME [--out DIR] [--duration S] [--law paper|three-input]
+    auvform scenarios [--json | --export NAME [--out FILE.toml]]
+    auvform simulate NAME | --scenario-file FILE.toml [--out DIR] [--duration S] [--law paper|three-input]
                           [--limits none|realistic] [--rmap robust|exact|printed]
     auvform table [--limits none,realistic] [--law paper,three-input] [--out FILE.md]
     auvform demo [--out DIR]
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 
@@ -34,11 +35,25 @@ def _registry():
     return SCENARIOS
 
 
-def _check_scenario(parser: argparse.ArgumentParser, name: str):
+def _fail(parser: argparse.ArgumentParser, message: str):
+    """A user error: one line on stderr (``auvform simulate: error: ...``), exit status 2."""
+    parser.exit(2, f"{parser.prog}: error: {' '.join(str(message).split())}\n")
+
+
+def _check_scenario(parser: argparse.ArgumentParser, name: str, hint: str = ""):
     reg = _registry()
     if name not in reg:
-        parser.error(f"unknown scenario {name!r}; allowed names: {', '.join(reg)}")
+        _fail(parser, f"unknown scenario {name!r}; allowed names: {', '.join(reg)}{hint}")
     return reg[name]
+
+
+def _load_scenario_file(parser: argparse.ArgumentParser, path: str):
+    from auvform_env.scenario_io import load_scenario
+
+    try:
+        return load_scenario(path)
+    except ValueError as exc:
+        _fail(parser, str(exc))
 
 
 def _csv_choices(allowed):
@@ -78,18 +93,22 @@ def run_scenario(
 ):
     """Simulate ``name`` with the analytic controllers; write metrics.json and the four figures to ``out_dir``.
 
+    ``name``: a registered scenario name, a Scenario object or the path of a ``.toml`` scenario file.
     Returns the metrics dict written (``trajectory_metrics`` plus the run's settings and wall times).
     """
     from auvform_env.metrics import trajectory_metrics
     from auvform_env.rendering import save_paper_figures
-    from auvform_env.scenarios import get_scenario
+    from auvform_env.scenario_io import resolve_scenario
     from baselines.closed_loop import DEFAULT_H, simulate
 
     def say(msg):
         if not quiet:
             print(msg, flush=True)
 
-    scenario = get_scenario(name)
+    scenario = resolve_scenario(name)
+    if isinstance(scenario, str):  # "random" is a family, not one scenario
+        raise ValueError("run_scenario needs one scenario (a name, a Scenario or a .toml file), got 'random'")
+    name = scenario.name
     limits = limits or scenario.limits
     duration = float(duration if duration is not None else scenario.duration)
     wall = {}
@@ -197,6 +216,21 @@ def acceptance_table(
 
 def cmd_scenarios(args, parser):
     reg = _registry()
+    if args.out is not None and args.export is None:
+        _fail(parser, "--out needs --export NAME")
+    if args.export is not None:
+        from auvform_env.scenario_io import save_scenario, to_toml
+
+        scenario = _check_scenario(parser, args.export)
+        if args.out is None:
+            print(to_toml(scenario), end="")
+            return 0
+        try:
+            save_scenario(scenario, args.out)
+        except OSError as exc:
+            _fail(parser, f"cannot write {args.out}: {exc.strerror or exc}")
+        print(f"wrote {args.out}", file=sys.stderr)
+        return 0
     if args.json:
         print(json.dumps([s.summary() for s in reg.values()], indent=2))
         return 0
@@ -209,13 +243,22 @@ def cmd_scenarios(args, parser):
 
 
 def cmd_simulate(args, parser):
-    _check_scenario(parser, args.name)
+    if args.name is not None and args.scenario_file is not None:
+        _fail(
+            parser, f"give a scenario NAME or --scenario-file, not both (got {args.name!r} and {args.scenario_file!r})"
+        )
+    if args.name is None and args.scenario_file is None:
+        _fail(parser, "give a scenario NAME (see `auvform scenarios`) or --scenario-file FILE.toml")
     if args.duration is not None and not args.duration > 0:
-        parser.error(f"--duration must be > 0 (s), got {args.duration!r}")
-    out = args.out or os.path.join("out", args.name)
+        _fail(parser, f"--duration must be > 0 (s), got {args.duration!r}")
+    if args.scenario_file is not None:
+        scenario = _load_scenario_file(parser, args.scenario_file)
+    else:
+        scenario = _check_scenario(parser, args.name, " (or --scenario-file FILE.toml)")
+    out = args.out or os.path.join("out", re.sub(r"[^\w.-]", "_", scenario.name).lstrip(".") or "scenario")
     t0 = time.perf_counter()
     m = run_scenario(
-        args.name,
+        scenario,
         out,
         law=args.law,
         limits=args.limits,
@@ -306,12 +349,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("scenarios", help="list the registered scenarios")
-    s.add_argument("--json", action="store_true", help="print every scenario's summary as JSON")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--json", action="store_true", help="print every scenario's summary as JSON")
+    g.add_argument("--export", metavar="NAME", default=None, help="print scenario NAME as a TOML scenario file")
+    s.add_argument("--out", metavar="FILE", default=None, help="with --export: write the TOML to FILE instead")
     s.set_defaults(func=cmd_scenarios, subparser=s)
 
     s = sub.add_parser("simulate", help="simulate one scenario with the analytic controllers")
-    s.add_argument("name", metavar="NAME", help="registered scenario name (see `auvform scenarios`)")
-    s.add_argument("--out", default=None, help="output directory (default out/NAME)")
+    s.add_argument("name", metavar="NAME", nargs="?", default=None, help="registered scenario (`auvform scenarios`)")
+    s.add_argument("--scenario-file", metavar="FILE", default=None, help="a TOML scenario file instead of NAME")
+    s.add_argument("--out", default=None, help="output directory (default out/<scenario name>)")
     s.add_argument("--duration", type=float, default=None, help="simulated seconds (default: the scenario's)")
     s.add_argument("--law", choices=LAW_CHOICES, default="three-input", help="follower law (default three-input)")
     s.add_argument("--limits", choices=LIMIT_CHOICES, default=None, help="actuator limits (default: the scenario's)")
