@@ -101,3 +101,90 @@ def test_table_rejects_bad_choice(capsys):
         cli.main(["table", "--limits", "none,huge"])
     assert exc.value.code == 2
     assert "realistic" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- scenario files
+
+
+def test_export_prints_the_toml(capsys):
+    from auvform_env.scenario_io import from_toml, to_toml
+
+    assert cli.main(["scenarios", "--export", "F4"]) == 0
+    out = capsys.readouterr().out
+    assert out == to_toml(SCENARIOS["F4"])
+    assert from_toml(out) == SCENARIOS["F4"]
+
+
+def test_export_writes_the_file(tmp_path, capsys):
+    from auvform_env.scenario_io import load_scenario
+
+    f = tmp_path / "f4.toml"
+    assert cli.main(["scenarios", "--export", "F4", "--out", str(f)]) == 0
+    assert capsys.readouterr().out == ""
+    assert load_scenario(f) == SCENARIOS["F4"]
+
+
+def test_simulate_from_a_scenario_file_matches_by_name(tmp_path, capsys):
+    f = tmp_path / "f1.toml"
+    assert cli.main(["scenarios", "--export", "F1", "--out", str(f)]) == 0
+    a, b = tmp_path / "by_file", tmp_path / "by_name"
+    assert cli.main(["simulate", "--scenario-file", str(f), "--duration", "1", "--out", str(a)]) == 0
+    assert cli.main(["simulate", "F1", "--duration", "1", "--out", str(b)]) == 0
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    for m in (ma, mb):
+        del m["wall_time_s"]
+    assert ma == mb and ma["scenario"] == "F1"
+
+
+def test_run_scenario_accepts_a_scenario_object(tmp_path):
+    s = SCENARIOS["F1"].with_options(name="my-F1")
+    m = cli.run_scenario(s, str(tmp_path), duration=0.5, quiet=True)
+    assert m["scenario"] == "my-F1" and m["duration_s"] == 0.5
+    with pytest.raises(ValueError, match="random"):
+        cli.run_scenario("random", str(tmp_path), quiet=True)
+
+
+def _bad_f4(tmp_path):
+    from auvform_env.scenario_io import to_toml
+
+    lines = to_toml(SCENARIOS["F4"]).splitlines()
+    n = [i for i, ln in enumerate(lines) if ln.startswith("rho_d =")][1]
+    lines[n] = "rho_d = -1.0"
+    f = tmp_path / "bad.toml"
+    f.write_text("\n".join(lines) + "\n")
+    return f, n + 1
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["simulate", "--scenario-file", "{bad}"], "{bad}:{line}: slots[1].rho_d: must be > 0 (m), got -1.0"),
+        (["simulate", "--scenario-file", "{missing}"], "{missing}: no such scenario file"),
+        (["simulate", "F1", "--scenario-file", "{bad}"], "not both"),
+        (["simulate"], "--scenario-file"),
+        (["scenarios", "--export", "NOPE"], "unknown scenario 'NOPE'"),
+        (["scenarios", "--out", "x.toml"], "--out needs --export"),
+        (["scenarios", "--export", "F4", "--out", "{tmp}/no/such/dir/f4.toml"], "cannot write"),
+    ],
+)
+def test_scenario_file_errors_one_line_exit_2(tmp_path, capsys, args, expected):
+    bad, line = _bad_f4(tmp_path)
+    fill = dict(bad=bad, line=line, missing=tmp_path / "missing.toml", tmp=tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        cli.main([a.format(**fill) for a in args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    assert err.startswith(f"auvform {args[0]}: error: ") and expected.format(**fill) in err
+
+
+def test_bad_scenario_file_in_a_real_process(tmp_path):
+    bad, line = _bad_f4(tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "agents.cli", "simulate", "--scenario-file", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == f"auvform simulate: error: {bad}:{line}: slots[1].rho_d: must be > 0 (m), got -1.0\n"
