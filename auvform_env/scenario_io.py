@@ -193,14 +193,17 @@ def _key_lines(text: str) -> dict:
     """Map key paths (tuples of names and array-of-table indices) to 1-based line numbers."""
     found, counts, table, depth = {(): 1}, {}, (), 0
     array_key, elem = (), 0  # the open multi-line array and its next element's index
+    ml = None  # the delimiter of an open multi-line string
     for n, line in enumerate(text.splitlines(), 1):
+        if ml:
+            if line.count(ml) % 2:
+                ml = None
+            continue
         if depth > 0:
             if depth == 1 and line.lstrip()[:1] in ("[", "{"):
                 found.setdefault(array_key + (elem,), n)
                 elem += 1
             depth = max(0, depth + _depth_change(line))
-            continue
-        if '"""' in line or "'''" in line:  # multi-line strings: best effort, skip to the closing quotes
             continue
         m = _HEADER.match(line)
         if m and not _KEY.match(line):
@@ -221,7 +224,9 @@ def _key_lines(text: str) -> dict:
         if m:
             array_key, elem = table + tuple(_split_key(m.group(1))), 0
             found.setdefault(array_key, n)
-            depth = max(0, _depth_change(line[m.end() :]))
+            value = line[m.end() :]
+            ml = next((q for q in ('"""', "'''") if value.count(q) % 2), None)
+            depth = 0 if ml else max(0, _depth_change(value))
     return found
 
 

@@ -57,6 +57,36 @@ def test_round_trip_waypoint_path():
     assert 'type = "waypoint"' in to_toml(s)
 
 
+def test_a_new_path_type_needs_only_the_registry(monkeypatch):
+    """Generic over the dataclass fields: tuple fields (waypoints) become arrays of arrays, and back."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Polyline(Path):
+        points: tuple
+        speed: float = 1.0
+        name: str = "poly"
+
+        def derivatives(self, t):
+            raise NotImplementedError
+
+    monkeypatch.setitem(PATH_TYPES, "polyline", Polyline)
+    s = SCENARIOS["F1"].with_options(path=Polyline(((0.0, 0.0), (10.0, -2.5), (1e-7, 3.0)), speed=0.75))
+    text = to_toml(s)
+    assert "points = [[0.0, 0.0], [10.0, -2.5], [1e-07, 3.0]]" in text
+    assert from_toml(text) == s
+    bad = text.replace("speed = 0.75", "speed = [0.75]")
+    n = bad.splitlines().index("speed = [0.75]") + 1
+    assert _error(bad) == f"f4.toml:{n}: path.speed: must be a number, got [0.75] (an array)"
+    bad = text.replace("points = [[", "# points = [[")
+    assert _error(bad).startswith(f"f4.toml:{bad.splitlines().index('[path]') + 1}: path.points: missing key")
+
+
+def test_multiline_strings_do_not_confuse_the_line_numbers():
+    text = F4.replace('figure = "Fig. 13"', 'figure = """\n[[slots]]\nrho_d = 1\n"""')
+    text, n = _edit(text, "rho_d =", "rho_d = -1.0", occurrence=2)  # the string's line is the first hit
+    assert _error(text) == f"f4.toml:{n}: slots[1].rho_d: must be > 0 (m), got -1.0"
+
+
 def test_path_registry_names_the_written_types():
     assert PATH_TYPES["radial"] is RadialPath and PATH_TYPES["line"] is LinePath
 
