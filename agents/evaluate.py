@@ -111,22 +111,10 @@ def _is_path(spec: str) -> bool:
 
 
 def _load_file(path: str):
-    """A Scenario from a ``.toml`` file, through :mod:`auvform_env.scenario_io` when this version has it."""
-    import importlib
+    """A Scenario from a ``.toml`` file (:func:`auvform_env.scenario_io.load_scenario`); ValueError naming the line."""
+    from auvform_env.scenario_io import load_scenario
 
-    try:
-        load = getattr(importlib.import_module("auvform_env.scenario_io"), "load_scenario", None)
-    except ImportError:
-        load = None
-    if not os.path.isfile(path):
-        raise ValueError(f"scenario file {path!r}: no such file")
-    if load is None:
-        raise ValueError(f"scenario file {path!r}: this version of auvform_env cannot read scenario files")
-    try:
-        return load(path)
-    except (OSError, ValueError, TypeError, KeyError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ValueError(f"scenario file {path!r}: {msg}") from exc
+    return load_scenario(path)
 
 
 def resolve_spec(spec, default_limits: str = "realistic") -> ScenarioSpec:
@@ -189,7 +177,7 @@ def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: f
     Training uses 3 followers with slots at 1.5-4 m; this draws layouts and team sizes the policy
     never saw, from the seed (the same concrete scenario for every controller).
     """
-    from auvform_env.batch import RandomSpec, random_scenario
+    from auvform_env.random_family import RandomSpec, random_scenario
 
     spec = RandomSpec(n_followers=n_followers, rho_range=(2.0, 5.0), min_slot_gap=1.5,
                       duration=float(duration) if duration is not None else 30.0)  # fmt: skip
@@ -199,7 +187,8 @@ def unseen_random_scenario(n_followers: int, seed: int, limits: str, duration: f
 
 def training_random_scenario(seed: int, limits: str, duration: float | None = None):
     """``random``: the concrete scenario the env draws for ``reset(seed=seed)`` (the training family)."""
-    from auvform_env.batch import EnvConfig, FormationBatch
+    from auvform_env.batch import FormationBatch
+    from auvform_env.config import EnvConfig
 
     batch = FormationBatch(EnvConfig(scenario="random", limits=limits, duration=duration), 1)
     batch.reset(seed=int(seed))
@@ -209,20 +198,12 @@ def training_random_scenario(seed: int, limits: str, duration: float | None = No
 def perturb_start(scenario, seed: int, radius: float, heading: float = PERTURB_HEADING):
     """Every follower's start moved uniformly within a disk of ``radius`` (m), heading +-``heading`` (rad).
 
-    ``auvform_env.scenarios.perturb_start`` when this version has it; else the same draws here:
-    ``SeedSequence([seed, 0xA11F])``, per follower r = radius sqrt(U), angle U(-pi, pi), heading U(-h, h).
+    :func:`auvform_env.scenarios.perturb_start`: ``SeedSequence([seed, 0xA11F])``, per follower
+    r = radius sqrt(U), angle U(-pi, pi), heading U(-h, h); the same draws for every scenario.
     """
-    from auvform_env import scenarios
+    from auvform_env.scenarios import perturb_start as world_perturb_start
 
-    fn = getattr(scenarios, "perturb_start", None)
-    if fn is not None:
-        return fn(scenario, seed, radius, heading=heading)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA11F]))
-    fol = []
-    for f in scenario.followers0:
-        r, a = radius * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
-        fol.append((f[0] + r * math.cos(a), f[1] + r * math.sin(a), f[2] + rng.uniform(-heading, heading), *f[3:]))
-    return scenario.with_options(followers0=tuple(fol))
+    return world_perturb_start(scenario, seed, radius, heading=heading)
 
 
 def episode_scenario(spec, seed: int, limits: str, init_noise: float = 0.0, duration: float | None = None):
@@ -245,24 +226,11 @@ def episode_scenario(spec, seed: int, limits: str, init_noise: float = 0.0, dura
 
 
 def true_errors(batch, b: int = 0) -> np.ndarray:
-    """(N, 3) float64 Eq. 24 errors (e_x, e_y, e_phi) of env ``b``'s followers, from the true state.
+    """(N, 3) float64 Eq. 24 errors (e_x, e_y, e_phi) of env ``b``'s followers at the current true state.
 
-    ``batch.errors`` when the batch keeps them; else computed here from ``batch.y`` (unclipped,
-    never from the observation).
+    ``batch.errors``: computed by the world from ``batch.y`` (unclipped), never the observation.
     """
-    errors = getattr(batch, "errors", None)
-    if errors is not None:
-        return np.array(errors[b], dtype=float)
-    from auvform_env.formation import formation_error, slot
-
-    y = np.asarray(batch.y[b], dtype=float)
-    x, yl, phi, r = y[0], y[1], y[2], y[5]
-    fol = y[6:].reshape(-1, 6)
-    rho_d, phibar, kappa, omega_s = np.asarray(batch.slots[b], dtype=float).T
-    phi_d, _ = slot(phibar, kappa, omega_s, float(batch.t[b]), phi, r)
-    a = float(batch.scenarios[b].gains.a)
-    ex, ey, ephi = formation_error(x, yl, phi, fol[:, 0], fol[:, 1], fol[:, 2], phi, rho_d, phi_d, a)
-    return np.stack([ex, ey, ephi], axis=-1).astype(float)
+    return np.array(batch.errors[b], dtype=float)
 
 
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
@@ -405,7 +373,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     ``episodes/*.npz`` per episode (:mod:`agents.results`), all :mod:`agents.report` reads.
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
     """
-    from auvform_env.batch import EnvConfig
+    from auvform_env.config import EnvConfig
 
     from .results import episode_path, save_episode
 
@@ -474,7 +442,8 @@ def versions() -> dict:
             v[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - optional
             v[mod] = None
-    from auvform_env.batch import OBS_LAYOUT_VERSION, EnvConfig
+    from auvform_env.config import EnvConfig
+    from auvform_env.observe import OBS_LAYOUT_VERSION
 
     cfg = EnvConfig()
     v["obs_layout_version"] = OBS_LAYOUT_VERSION
@@ -579,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _main(argv) -> int:
-    from auvform_env.batch import EnvConfig
+    from auvform_env.config import EnvConfig
 
     args = build_parser().parse_args(argv)
     # every user error is found here, before the first episode

@@ -6,14 +6,14 @@ import math
 import os
 import subprocess
 import sys
-import types
 
 import numpy as np
 import pytest
 
 from agents import evaluate as ev
 from agents import results
-from auvform_env.batch import EnvConfig, FormationBatch
+from auvform_env.batch import FormationBatch
+from auvform_env.config import EnvConfig
 from auvform_env.scenarios import SCENARIOS, get_scenario
 from baselines.brains import LyapunovFollower
 
@@ -29,17 +29,16 @@ def strip(rows, drop=("wall_s",)):
 # ----------------------------------------------------------------------------- scores from the true state
 
 
-def test_true_errors_equal_the_clean_observation_and_prefer_batch_errors():
+def test_true_errors_are_the_batch_errors_and_equal_the_clean_observation():
     b = FormationBatch(EnvConfig(scenario="F3-1"), 1)
     obs = b.reset(seed=0)
     brain = LyapunovFollower("three-input")
     for _ in range(30):
         e = ev.true_errors(b, 0)
         assert e.dtype == np.float64 and e.shape == (b.n, 3)
+        np.testing.assert_array_equal(e, b.errors[0])
         np.testing.assert_allclose(e, obs[0, :, :3], atol=2e-5)  # the observation is the same Eq. 24, float32
         obs = b.step(brain.act(obs[0])[None])[0]
-    b.errors = np.full((1, b.n, 3), 7.0)  # a batch that keeps its own true errors is used as is
-    np.testing.assert_array_equal(ev.true_errors(b, 0), 7.0)
 
 
 class _Oracle:
@@ -174,25 +173,22 @@ def test_random_spec_runs_the_scenario_the_env_draws():
     assert scen == b.scenarios[0]
 
 
-def test_scenario_file_spec(tmp_path, monkeypatch):
-    """A .toml path is loaded through auvform_env.scenario_io.load_scenario; the label is the file stem."""
+def test_scenario_file_spec(tmp_path):
+    """A .toml path (or PATH@LIMITS) runs like the scenario it holds; the row label is the file stem."""
+    from auvform_env.scenario_io import save_scenario
+
     path = tmp_path / "my_case.toml"
-    path.write_text("# stand-in\n")
-    loaded = []
-    fake = types.ModuleType("auvform_env.scenario_io")
-
-    def load_scenario(p):
-        loaded.append(os.fspath(p))
-        return get_scenario("F1").with_options(name="inner-name")
-
-    fake.load_scenario = load_scenario
-    monkeypatch.setitem(sys.modules, "auvform_env.scenario_io", fake)
-    rows = ev.evaluate(["lyapunov-3in"], [str(path), f"{path}@none"], [0], duration=0.3)
-    assert [r["scenario"] for r in rows] == ["my_case", "my_case@none"]
-    assert [r["limits"] for r in rows] == ["realistic", "none"]
-    assert loaded == [str(path)] * len(loaded) and loaded
-    with pytest.raises(ValueError, match="no such file"):
+    save_scenario(get_scenario("F1").with_options(name="inner-name"), str(path))
+    rows = ev.evaluate(["lyapunov-3in"], [str(path), f"{path}@none", "F1"], [0], duration=0.3, init_noise=0.4)
+    assert [r["scenario"] for r in rows] == ["my_case", "my_case@none", "F1"]
+    assert [r["limits"] for r in rows] == ["realistic", "none", "realistic"]
+    assert strip(rows[:1], ("wall_s", "scenario")) == strip(rows[2:], ("wall_s", "scenario"))
+    with pytest.raises(ValueError, match="no such"):
         ev.resolve_spec(str(tmp_path / "absent.toml"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text(path.read_text().replace("duration = ", "duration = -", 1))
+    with pytest.raises(ValueError, match="bad.toml:"):
+        ev.resolve_spec(str(bad))
 
 
 def test_bad_specs_are_refused_before_any_episode(monkeypatch):
