@@ -6,8 +6,30 @@ the PettingZoo / Gymnasium environments. Importing it registers ``AUVFormation-v
 """
 
 from .params import LIMITS, Gains, Limits, VehicleParams, get_limits
-from .references import PATHS, LinePath, Path, RadialPath, get_path
-from .scenarios import PAPER_SCENARIOS, SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
+from .references import (
+    PATHS,
+    LinePath,
+    LissajousPath,
+    Path,
+    RadialPath,
+    WaypointPath,
+    ellipse,
+    fit_path,
+    get_path,
+    register_path,
+)
+from .scenario_io import load_scenario, save_scenario, to_toml
+from .scenarios import (
+    PAPER_SCENARIOS,
+    SCENARIOS,
+    Disturbance,
+    ParamChange,
+    Scenario,
+    Slot,
+    get_scenario,
+    perturb_start,
+    place_followers,
+)
 from .trajectory import Trajectory
 
 __version__ = "0.1.0"
@@ -57,7 +79,17 @@ __all__ = [
     "LinePath",
     "Path",
     "RadialPath",
+    "LissajousPath",
+    "WaypointPath",
+    "ellipse",
+    "fit_path",
+    "register_path",
     "get_path",
+    "load_scenario",
+    "save_scenario",
+    "to_toml",
+    "place_followers",
+    "perturb_start",
     "PAPER_SCENARIOS",
     "SCENARIOS",
     "Disturbance",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -16,7 +17,7 @@ ACTION_MODES = ("velocity", "force")
 
 def resolve_scenario_option(spec):
     """A registered name or ``"random"`` as is; a Scenario as is; a ``.toml`` path loaded (scenario files)."""
-    if isinstance(spec, str) and spec.endswith(".toml"):
+    if isinstance(spec, os.PathLike) or (isinstance(spec, str) and spec.endswith(".toml")):
         from .scenario_io import load_scenario
 
         return load_scenario(spec)
@@ -66,7 +67,8 @@ class EnvConfig:
     def __post_init__(self):
         object.__setattr__(self, "scenario", resolve_scenario_option(self.scenario))
         if isinstance(self.scenario, str) and self.scenario != "random" and self.scenario not in SCENARIOS:
-            raise ValueError(f"scenario must be 'random' or one of {sorted(SCENARIOS)}, got {self.scenario!r}")
+            raise ValueError(f"scenario must be 'random', a .toml scenario file or one of {sorted(SCENARIOS)}, "
+                             f"got {self.scenario!r}")
         if not isinstance(self.scenario, (str, Scenario)):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(self.scenario).__name__}")
         if self.action_mode not in ACTION_MODES:

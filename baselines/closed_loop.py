@@ -26,6 +26,7 @@ from auvform_env.formation import (
     slot,
     u2,
 )
+from auvform_env.scenarios import Scenario
 from auvform_env.world import (
     EDGE_TOL,
     N_AUX,
@@ -259,11 +260,13 @@ def simulate(
     record_dt=0.01,
     leader_recovery=False,
 ):
-    """Simulate one scenario (object or registered name); see :func:`simulate_batch`."""
-    from auvform_env.scenarios import get_scenario
+    """Simulate one scenario (a Scenario, a registered name or a ``.toml`` file); see :func:`simulate_batch`."""
+    from auvform_env.scenario_io import resolve_scenario
 
-    if isinstance(scenario, str):
-        scenario = get_scenario(scenario)
+    scenario = resolve_scenario(scenario)
+    if not isinstance(scenario, Scenario):
+        raise ValueError("simulate: the random family has no fixed scenario; draw one with "
+                         "auvform_env.random_family.random_scenario")
     return simulate_batch([scenario], law, rmap, limits, duration, h, record_dt, leader_recovery)[0]
 
 
