@@ -9,17 +9,191 @@ training config, package version). Every entry is a plain numeric / byte array, 
 Arrays: ``W0, b0, W1, b1, ...`` (hidden layers, ``W`` of shape (out, in) as torch stores it),
 ``W_out, b_out`` (action_net), ``obs_mean, obs_var`` (VecNormalize ``obs_rms``), ``obs_clip``,
 ``obs_eps`` and ``meta`` (UTF-8 JSON as uint8).
+
+:meth:`NumpyPolicy.load` is strict: before anything is decompressed it reads the zip directory and
+every member's ``.npy`` header and refuses a file whose declared sizes exceed :data:`MAX_TOTAL_BYTES`
+(or one array :data:`MAX_ARRAY_BYTES`); it then checks the whole layout (every array present,
+hidden layers contiguous, shapes chained from the observation size to the 3 actions, one known
+activation per hidden layer, every value finite, ``obs_var`` > 0, ``obs_clip`` > 0) and the metadata
+record. Every failure is a one-line ``ValueError`` naming the field. With ``config=`` (an
+:class:`~auvform_env.batch.EnvConfig`) it also refuses a policy trained for another action mode or
+control period (:meth:`NumpyPolicy.check_compatible`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import zipfile
 
 import numpy as np
 
 FORMAT = "auvform-numpy-policy/1"
 ACTIVATIONS = {"Tanh": np.tanh, "ReLU": lambda x: np.maximum(x, 0.0), "Identity": lambda x: x}
+
+MAX_TOTAL_BYTES = 64 * 2**20
+"""refuse a policy file whose members declare more than this many uncompressed bytes in all"""
+MAX_ARRAY_BYTES = 32 * 2**20
+"""refuse a policy file with one array (as its ``.npy`` header declares it) larger than this"""
+MAX_META_BYTES = 2**20
+"""bound on the JSON metadata record"""
+MAX_HIDDEN_LAYERS = 64
+_FIXED = ("W_out", "b_out", "obs_mean", "obs_var", "obs_clip", "obs_eps", "meta")
+
+
+def _inspect_npz(path: str) -> dict:
+    """Member name -> (shape, dtype) from the zip directory and each ``.npy`` header, refusing any
+    declared size over the caps before a byte of array data is decompressed."""
+    from numpy.lib import format as npf
+
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"{path}: not a policy file (not a readable .npz archive: {exc})") from None
+    out = {}
+    with zf:
+        infos = zf.infolist()
+        total = sum(i.file_size for i in infos)
+        if total > MAX_TOTAL_BYTES:
+            big = max(infos, key=lambda i: i.file_size)
+            raise ValueError(f"{path}: members declare {total} uncompressed bytes ({big.filename!r}: "
+                             f"{big.file_size}), over the {MAX_TOTAL_BYTES}-byte cap of a policy file")  # fmt: skip
+        for info in infos:
+            name = info.filename
+            if not name.endswith(".npy") or "/" in name:
+                raise ValueError(f"{path}: unexpected member {name!r} (a policy file holds only .npy arrays)")
+            key = name[:-4]
+            if key in out:
+                raise ValueError(f"{path}: array {key!r} appears twice")
+            if info.file_size > MAX_ARRAY_BYTES:
+                raise ValueError(f"{path}: array {key!r} declares {info.file_size} bytes, over the "
+                                 f"{MAX_ARRAY_BYTES}-byte cap")  # fmt: skip
+            try:
+                with zf.open(info) as fh:
+                    version = npf.read_magic(fh)
+                    if version == (1, 0):
+                        shape, fortran, dtype = npf.read_array_header_1_0(fh, max_header_size=10_000)
+                    elif version == (2, 0):
+                        shape, fortran, dtype = npf.read_array_header_2_0(fh, max_header_size=10_000)
+                    else:
+                        raise ValueError(f"unsupported .npy version {version}")
+                    header_len = fh.tell()
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, SyntaxError) as exc:
+                msg = " ".join(str(exc).split())
+                raise ValueError(f"{path}: array {key!r} has an unreadable .npy header ({msg})") from None
+            if dtype.hasobject or dtype.kind not in "fiub":
+                raise ValueError(f"{path}: array {key!r} has dtype {dtype}, expected a plain numeric dtype")
+            if len(shape) > 2 or any(int(d) < 0 for d in shape):
+                raise ValueError(f"{path}: array {key!r} has shape {shape}, expected at most 2 dimensions")
+            nbytes = math.prod(int(d) for d in shape) * dtype.itemsize
+            if nbytes > MAX_ARRAY_BYTES or nbytes != info.file_size - header_len:
+                raise ValueError(f"{path}: array {key!r} declares shape {shape} ({nbytes} bytes) but its member "
+                                 f"holds {info.file_size - header_len} bytes (cap {MAX_ARRAY_BYTES})")  # fmt: skip
+            out[key] = (tuple(int(d) for d in shape), dtype)
+    return out
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def validate_meta(meta, where: str = "policy") -> dict:
+    """Check the metadata record's fields; returns it. Raises ValueError naming the field."""
+    from auvform_env.batch import ACTION_MODES, OBS_DIM
+
+    if not isinstance(meta, dict):
+        raise ValueError(f"{where}: meta must be a JSON object, got {type(meta).__name__}")
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{where}: unknown policy format {meta.get('format')!r}, expected {FORMAT!r}")
+    lay = meta.get("obs_layout_version")
+    if not isinstance(lay, int) or isinstance(lay, bool):
+        raise ValueError(f"{where}: meta obs_layout_version must be an int, got {lay!r}")
+    if "obs_dim" in meta and meta["obs_dim"] != OBS_DIM:
+        raise ValueError(f"{where}: meta obs_dim is {meta['obs_dim']!r}, but observations have {OBS_DIM} entries")
+    if meta.get("action_mode", "velocity") not in ACTION_MODES:
+        raise ValueError(f"{where}: meta action_mode must be one of {ACTION_MODES}, got {meta.get('action_mode')!r}")
+    dt = meta.get("control_dt", 0.02)
+    if not (_finite_number(dt) and dt > 0):
+        raise ValueError(f"{where}: meta control_dt must be a finite number > 0 (s), got {dt!r}")
+    if not isinstance(meta.get("residual", False), bool):
+        raise ValueError(f"{where}: meta residual must be true or false, got {meta.get('residual')!r}")
+    for key in ("residual_scale", "residual_gate_m"):
+        v = meta.get(key, 0.0)
+        if not (_finite_number(v) and v >= 0):
+            raise ValueError(f"{where}: meta {key} must be a finite number >= 0, got {v!r}")
+    if meta.get("residual", False) and not meta.get("residual_scale", 0.0) > 0:
+        raise ValueError(f"{where}: meta residual_scale must be > 0 for a residual policy, got "
+                         f"{meta.get('residual_scale')!r}")  # fmt: skip
+    rep = meta.get("action_repeat", 1)
+    if not (isinstance(rep, int) and not isinstance(rep, bool) and rep >= 1):
+        raise ValueError(f"{where}: meta action_repeat must be an int >= 1, got {rep!r}")
+    acts = meta.get("activations")
+    if not (isinstance(acts, list) and all(isinstance(a, str) for a in acts)):
+        raise ValueError(f"{where}: meta activations must be a list of names, got {acts!r}")
+    unknown = [a for a in acts if a not in ACTIVATIONS]
+    if unknown:
+        raise ValueError(f"{where}: meta activations has unknown names {unknown}; known: {sorted(ACTIVATIONS)}")
+    return meta
+
+
+def validate_arrays(arrays: dict, meta: dict, where: str = "policy") -> int:
+    """Check the network layout of ``arrays`` (without ``meta``) against ``meta``; returns the hidden-layer count.
+
+    Raises ValueError naming the offending array or field.
+    """
+    from auvform_env.batch import OBS_DIM
+
+    hidden = sorted(int(k[1:]) for k in arrays if k[:1] in "Wb" and k[1:].isdigit())
+    n = max(hidden) + 1 if hidden else 0
+    if n > MAX_HIDDEN_LAYERS:
+        raise ValueError(f"{where}: {n} hidden layers, over the bound of {MAX_HIDDEN_LAYERS}")
+    required = [f"{c}{i}" for i in range(n) for c in "Wb"] + [k for k in _FIXED if k != "meta"]
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise ValueError(f"{where}: missing arrays {missing} (hidden layers must be W0, b0 ... W{{k}}, b{{k}} "
+                         f"without gaps, plus {', '.join(_FIXED)})")  # fmt: skip
+    extra = sorted(set(arrays) - set(required))
+    if extra:
+        raise ValueError(f"{where}: unexpected arrays {extra}")
+    for k in required:
+        a = arrays[k]
+        if not (isinstance(a, np.ndarray) and a.dtype.kind in "fiu"):
+            raise ValueError(f"{where}: array {k!r} must be a numeric array, got {getattr(a, 'dtype', type(a))}")
+    acts = meta.get("activations", [])
+    if len(acts) != n:
+        raise ValueError(f"{where}: meta activations has {len(acts)} entries ({acts}) for {n} hidden layers "
+                         f"(one per layer W0..W{n - 1})")  # fmt: skip
+    fan_in = OBS_DIM
+    for k in [f"W{i}" for i in range(n)] + ["W_out"]:
+        w, b = arrays[k], arrays["b" + k[1:]]
+        if w.ndim != 2 or w.shape[1] != fan_in:
+            src = "the observation size" if k == "W0" or n == 0 else "the previous layer's width"
+            raise ValueError(f"{where}: array {k!r} has shape {w.shape}, expected (width, {fan_in}) ({src})")
+        if b.shape != (w.shape[0],):
+            raise ValueError(f"{where}: array {'b' + k[1:]!r} has shape {b.shape}, expected ({w.shape[0]},) "
+                             f"to match {k!r} {w.shape}")  # fmt: skip
+        fan_in = w.shape[0]
+    if arrays["W_out"].shape[0] != 3:
+        raise ValueError(f"{where}: array 'W_out' has shape {arrays['W_out'].shape}, expected 3 outputs (actions)")
+    for k in ("obs_mean", "obs_var"):
+        if arrays[k].shape != (OBS_DIM,):
+            raise ValueError(f"{where}: array {k!r} has shape {arrays[k].shape}, expected ({OBS_DIM},)")
+    for k in ("obs_clip", "obs_eps"):
+        if arrays[k].size != 1 or arrays[k].ndim > 1:
+            raise ValueError(f"{where}: array {k!r} has shape {arrays[k].shape}, expected a scalar")
+    for k in required:
+        if k != "obs_clip" and not np.all(np.isfinite(arrays[k])):
+            raise ValueError(f"{where}: array {k!r} has non-finite values (NaN or inf)")
+    if not np.all(arrays["obs_var"] > 0):
+        raise ValueError(f"{where}: array 'obs_var' must be > 0 everywhere, min is {float(arrays['obs_var'].min())}")
+    clip = float(arrays["obs_clip"].reshape(()))
+    if not clip > 0:  # +inf (no clipping) is allowed
+        raise ValueError(f"{where}: array 'obs_clip' must be > 0, got {clip}")
+    eps = float(arrays["obs_eps"].reshape(()))
+    if not eps >= 0:
+        raise ValueError(f"{where}: array 'obs_eps' must be >= 0, got {eps}")
+    return n
 
 
 def _actor_layers(policy):
@@ -127,20 +301,20 @@ class NumpyPolicy:
     computed from the same (raw) observation.
     """
 
-    def __init__(self, arrays: dict, meta: dict, name: str | None = None):
+    def __init__(self, arrays: dict, meta: dict, name: str | None = None, where: str = "policy"):
+        arrays = {k: v for k, v in arrays.items() if k != "meta"}
+        validate_meta(meta, where)
+        n_hidden = validate_arrays(arrays, meta, where)
         self.meta = meta
-        self.weights = []
-        k = 0
-        while f"W{k}" in arrays:
-            self.weights.append((np.asarray(arrays[f"W{k}"], float), np.asarray(arrays[f"b{k}"], float)))
-            k += 1
+        self.weights = [(np.asarray(arrays[f"W{k}"], float), np.asarray(arrays[f"b{k}"], float))
+                        for k in range(n_hidden)]  # fmt: skip
         self.w_out = np.asarray(arrays["W_out"], float)
         self.b_out = np.asarray(arrays["b_out"], float)
         self.acts = [ACTIVATIONS[a] for a in meta["activations"]]
         self.obs_mean = np.asarray(arrays["obs_mean"], float)
         self.obs_var = np.asarray(arrays["obs_var"], float)
-        self.obs_clip = float(arrays["obs_clip"])
-        self.obs_eps = float(arrays["obs_eps"])
+        self.obs_clip = float(np.asarray(arrays["obs_clip"]).reshape(()))
+        self.obs_eps = float(np.asarray(arrays["obs_eps"]).reshape(()))
         self.residual = bool(meta.get("residual", False))
         self.residual_scale = float(meta.get("residual_scale", 0.0))
         self.residual_gate = float(meta.get("residual_gate_m", 0.0))
@@ -160,29 +334,66 @@ class NumpyPolicy:
             )
 
     @classmethod
-    def load(cls, path: str, expected_layout: int | None = None, name: str | None = None) -> NumpyPolicy:
-        """Load ``path``; raise ValueError if its observation layout is not ``expected_layout``.
+    def load(cls, path: str, expected_layout: int | None = None, name: str | None = None,
+             config=None) -> NumpyPolicy:  # fmt: skip
+        """Load ``path`` strictly (see the module docstring); every refusal is a one-line ValueError.
 
-        ``expected_layout`` defaults to the installed :data:`auvform_env.batch.OBS_LAYOUT_VERSION`.
+        ``expected_layout`` (default: the installed :data:`auvform_env.batch.OBS_LAYOUT_VERSION`) is the
+        observation layout the file must declare. ``config`` (an :class:`~auvform_env.batch.EnvConfig`):
+        also refuse a policy whose action mode or control period differs from that env's
+        (:meth:`check_compatible`).
         """
         from auvform_env.batch import OBS_LAYOUT_VERSION
 
         if expected_layout is None:
             expected_layout = OBS_LAYOUT_VERSION
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        if "meta" not in arrays:
+        header = _inspect_npz(path)  # sizes bounded before anything is decompressed
+        if "meta" not in header:
             raise ValueError(f"{path} is not an auvform policy file (no 'meta' record)")
-        meta = json.loads(arrays.pop("meta").tobytes().decode("utf-8"))
-        if meta.get("format") != FORMAT:
-            raise ValueError(f"{path}: unknown policy format {meta.get('format')!r}, expected {FORMAT!r}")
+        missing = [k for k in _FIXED if k not in header]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing}")
+        if header["meta"][1] != np.uint8 or len(header["meta"][0]) != 1 or header["meta"][0][0] > MAX_META_BYTES:
+            raise ValueError(f"{path}: 'meta' must be a 1-D uint8 array of at most {MAX_META_BYTES} bytes, "
+                             f"got shape {header['meta'][0]} {header['meta'][1]}")  # fmt: skip
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: unreadable array data ({' '.join(str(exc).split())})") from None
+        try:
+            meta = json.loads(arrays.pop("meta").tobytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: 'meta' is not UTF-8 JSON ({exc})") from None
+        validate_meta(meta, path)
         layout = meta.get("obs_layout_version")
         if layout != expected_layout:
             raise ValueError(
                 f"{path} was trained on observation layout {layout}, but layout {expected_layout} is expected "
                 f"(auvform_env.batch.OBS_LAYOUT_VERSION); retrain or export the policy for this layout"
             )
-        return cls(arrays, meta, name=name)
+        pol = cls(arrays, meta, name=name, where=path)
+        pol.path = path
+        if config is not None:
+            pol.check_compatible(config)
+        return pol
+
+    def check_compatible(self, config) -> None:
+        """Raise ValueError (one line, naming the field, the policy's value and the env's) unless this policy
+        was made for ``config``'s observation layout, action mode and control period."""
+        from auvform_env.batch import OBS_LAYOUT_VERSION
+
+        where = getattr(self, "path", None) or f"policy {self.name!r}"
+        checks = (
+            ("obs_layout_version", self.meta.get("obs_layout_version"), OBS_LAYOUT_VERSION),
+            ("action_mode", self.action_mode, config.action_mode),
+            ("control_dt", self.control_dt, float(config.control_dt)),
+        )
+        for field, mine, env in checks:
+            same = math.isclose(mine, env, rel_tol=1e-9, abs_tol=0.0) if field == "control_dt" else mine == env
+            if not same:
+                raise ValueError(f"{where}: policy {field} is {mine!r} but the env's is {env!r}; "
+                                 f"use a policy trained for this env")  # fmt: skip
 
     def reset(self, seed=None):
         self._held = None
@@ -221,4 +432,4 @@ class NumpyPolicy:
                 f"residual={self.residual}, scale={self.residual_scale})")  # fmt: skip
 
 
-__all__ = ["export_policy", "NumpyPolicy", "FORMAT"]
+__all__ = ["export_policy", "NumpyPolicy", "FORMAT", "validate_meta", "validate_arrays"]
