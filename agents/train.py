@@ -5,18 +5,24 @@
     python -m agents.train --total-timesteps 2500000 --seed 0 --out runs/ppo
     python -m agents.train --out runs/ppo --resume          # continue an interrupted run
     python -m agents.train --residual --log-std-init -1 --total-timesteps 1000000 --out runs/residual
+    python -m agents.train --scenario-file my_formation.toml --out runs/mine   # a scenario from a TOML file
 
 The shipped ``agents/policies/ppo_velocity.npz`` is that first run followed by two fine-tuning
 stages (``--init-from``, lower exploration noise and learning rate); ``agents/policies/README.md``
 has the exact commands, wall times and results.
 
 A run directory holds ``config.json`` (the :class:`TrainConfig`), TensorBoard logs (``tb_*``),
-``monitor.csv`` (VecMonitor episodes), ``curve.csv`` (periodic evaluation on held-out seeds),
-``checkpoint/`` (model zip + VecNormalize stats + ``state.json``; written every
+``monitor.csv`` (VecMonitor episodes; a resumed run appends to it, its ``t`` continuing), ``curve.csv``
+(periodic evaluation on held-out seeds), ``checkpoint/`` (model zip + VecNormalize stats + ``state.json``; written every
 ``checkpoint_every`` steps and on SIGINT/SIGTERM) and, when training completes, ``model.zip``,
 ``vecnormalize.pkl`` and ``policy.npz`` (the plain-array export, :mod:`agents.policy`).
 
 Step counts are follower-steps: one control period of one follower is one step.
+
+Command line: every user error (a bad flag value, ``--total-timesteps 0``, ``--resume`` without a
+checkpoint, malformed ``--random-options``, an unknown random-family key, a missing ``--init-from``
+run or ``--scenario-file``) is one line on stderr and exit status 2, checked before any work starts;
+``--debug`` shows the traceback instead.
 
 Residual mode: the policy's action is a bounded correction of the three-input Lyapunov law,
 ``action = clip(lyapunov_3in(obs) + residual_scale * policy_action, -1, 1)``, the baseline being
@@ -56,6 +62,8 @@ class TrainConfig:
     """scenarios simulated in parallel; SB3 sees num_scenarios x n_followers environments"""
     scenario: str = "random"
     """training scenario: 'random' (the RandomSpec family) or a registered name such as 'F1'"""
+    scenario_file: str | None = None
+    """train on the scenario in this TOML file (auvform_env.scenario_io.load_scenario) instead of --scenario"""
     n_followers: int = 3
     """followers per random scenario (ignored for a registered scenario, which fixes its own)"""
     random_options: dict = field(default_factory=dict)
@@ -147,22 +155,55 @@ class TrainConfig:
             raise ValueError(f"limits must be 'none' or 'realistic', got {self.limits!r}")
         if not (self.residual_scale > 0):
             raise ValueError(f"residual_scale must be > 0, got {self.residual_scale!r}")
-        for name in ("total_timesteps", "num_scenarios", "n_steps", "batch_size", "n_epochs"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
-                raise ValueError(f"{name} must be an int >= 1, got {getattr(self, name)!r}")
+        for name in ("total_timesteps", "num_scenarios", "n_steps", "batch_size", "n_epochs", "action_repeat",
+                     "n_followers"):  # fmt: skip
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if not isinstance(self.random_options, dict):
+            raise ValueError(f"random_options must be a JSON object of RandomSpec fields, got {self.random_options!r}")
+        from auvform_env.batch import RandomSpec
+
+        known = [f.name for f in dataclasses.fields(RandomSpec)]
+        known = [k for k in known if k != "n_followers"]  # its own flag
+        unknown = [k for k in self.random_options if k not in known]
+        if unknown:
+            raise ValueError(f"random_options has unknown keys {unknown}; known: {known} (n_followers is its own flag)")
+        if self.scenario_file is not None and self.scenario != "random":
+            raise ValueError(f"give scenario or scenario_file, not both (scenario={self.scenario!r}, "
+                             f"scenario_file={self.scenario_file!r})")  # fmt: skip
+        for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "reward_scale"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+    @property
+    def is_random(self) -> bool:
+        """Training on the random family (not a registered scenario, not a scenario file)."""
+        return self.scenario_file is None and self.scenario == "random"
+
+    def scenario_object(self):
+        """The training scenario: 'random', a registered name, or the Scenario read from ``scenario_file``."""
+        if self.scenario_file is None:
+            return self.scenario
+        try:
+            from auvform_env.scenario_io import load_scenario
+        except ImportError:
+            raise ValueError("scenario_file needs auvform_env.scenario_io, which this installation lacks") from None
+        return load_scenario(self.scenario_file)
 
     def env_config(self):
         """The :class:`~auvform_env.batch.EnvConfig` of the training environments."""
         from auvform_env.batch import EnvConfig, RandomSpec
 
         kw = {}
-        if self.scenario == "random":
+        if self.is_random:
             spec = RandomSpec(n_followers=self.n_followers, **self.random_options)
             if self.duration is not None:
                 spec = dataclasses.replace(spec, duration=self.duration)
             kw["random"] = spec
         return EnvConfig(
-            scenario=self.scenario,
+            scenario=self.scenario_object(),
             limits=self.limits,
             action_mode=self.action_mode,
             duration=self.duration,
@@ -286,8 +327,40 @@ def _make_training_reward(venv, scale, bootstrap, penalty):
     return TrainingReward(venv)
 
 
-def build_env(cfg: TrainConfig, monitor_path: str | None = None):
-    """Raw FormationVecEnv -> [ResidualVecEnv] -> VecMonitor (true env reward) -> training reward -> (VecNormalize)."""
+def _monitor_elapsed(path: str) -> float:
+    """The ``t`` (s since the monitor started) of the last episode in an existing monitor.csv (0 if none)."""
+    last = 0.0
+    try:
+        with open(path, newline="") as fh:
+            rows = [line for line in fh if line.strip() and not line.startswith("#")]
+        for row in csv.DictReader(rows):
+            try:
+                last = max(last, float(row.get("t", 0.0)))
+            except (TypeError, ValueError):
+                pass
+    except OSError:
+        pass
+    return last
+
+
+def _attach_monitor_file(venv, path: str, append: bool):
+    """Give a VecMonitor its episode file; with ``append`` (a resumed run) keep the existing rows and
+    continue their ``t`` column, instead of SB3's truncate-and-rewrite."""
+    from stable_baselines3.common.monitor import ResultsWriter
+
+    keep = append and os.path.exists(path) and os.path.getsize(path) > 0
+    if keep:
+        venv.t_start -= _monitor_elapsed(path)
+    venv.results_writer = ResultsWriter(path, header={"t_start": venv.t_start, "env_id": "None"},
+                                        override_existing=not keep)  # fmt: skip
+    return venv
+
+
+def build_env(cfg: TrainConfig, monitor_path: str | None = None, append_monitor: bool = False):
+    """Raw FormationVecEnv -> [ResidualVecEnv] -> VecMonitor (true env reward) -> training reward -> (VecNormalize).
+
+    ``append_monitor``: add to an existing ``monitor_path`` (a resumed run) rather than overwrite it.
+    """
     from stable_baselines3.common.vec_env import VecMonitor
 
     from agents.sb3_vec import FormationVecEnv
@@ -299,7 +372,9 @@ def build_env(cfg: TrainConfig, monitor_path: str | None = None):
         venv = make_residual_env(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
     if cfg.action_repeat > 1:
         venv = make_repeat_env(venv, cfg.action_repeat)
-    venv = VecMonitor(venv, filename=monitor_path)
+    venv = VecMonitor(venv)
+    if monitor_path is not None:
+        _attach_monitor_file(venv, monitor_path, append_monitor)
     return _make_training_reward(venv, cfg.reward_scale, cfg.bootstrap_terminations, cfg.termination_penalty)
 
 
@@ -455,7 +530,7 @@ class _Trainer:
             self.model, self.vecnorm, cfg.residual, cfg.residual_scale, ec, cfg.action_repeat, cfg.residual_gate_m
         )
         rets, rms = [], []
-        if cfg.scenario == "random":
+        if cfg.is_random:
             for s in cfg.eval_seeds:
                 r, e = rollout_batch(act, ec, cfg.eval_scenarios, s)
                 rets.append(r.ravel())
@@ -553,7 +628,7 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
     with open(cfg_path, "w") as fh:
         json.dump(cfg.to_json(), fh, indent=2)
 
-    venv = build_env(cfg, monitor_path=os.path.join(out, "monitor.csv"))
+    venv = build_env(cfg, monitor_path=os.path.join(out, "monitor.csv"), append_monitor=resume)
     if resume:
         with open(os.path.join(ckpt, "state.json")) as fh:
             state = json.load(fh)
@@ -642,11 +717,54 @@ def field_docs(cls=None) -> dict:
     return docs
 
 
+class UsageError(Exception):
+    """A user error on the command line: printed as one line on stderr, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line instead of argparse's usage block (the exit status stays 2)
+        raise UsageError(f"{message} (see --help)")
+
+
+def _int_arg(text: str) -> int:
+    """An int, also written as a float literal (2.5e6); 2.5 is refused rather than truncated."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not (math.isfinite(v) and v == int(v)):
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+    return int(v)
+
+
+def _int_list_arg(text: str) -> tuple:
+    try:
+        return tuple(_int_arg(x) for x in text.split(","))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def _json_object_arg(text: str) -> dict:
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg} at char {exc.pos}): {text!r}") from None
+    if not isinstance(v, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object {{...}}, got {text!r}")
+    return v
+
+
+_int_arg.__name__ = "integer"
+_int_list_arg.__name__ = "integer list"
+_json_object_arg.__name__ = "JSON object"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="python -m agents.train",
         description="Train PPO / residual followers (flags are the TrainConfig fields)",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,  # a misspelt flag is an error, not silently another flag
     )
     defaults = TrainConfig()
     try:
@@ -662,14 +780,14 @@ def build_parser() -> argparse.ArgumentParser:
         if isinstance(default, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=doc)
         elif f.name in ("net_arch", "eval_seeds"):
-            p.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=default,
-                           help=doc + " (comma separated ints)")  # fmt: skip
+            p.add_argument(flag, type=_int_list_arg, default=default, help=doc + " (comma separated ints)")
         elif f.name == "random_options":
-            p.add_argument(flag, type=json.loads, default={}, help=doc + " (JSON)")
-        elif f.name in ("duration", "init_from"):
-            p.add_argument(flag, type=float if f.name == "duration" else str, default=default, help=doc)
+            p.add_argument(flag, type=_json_object_arg, default={}, help=doc + " (JSON)")
+        elif f.name in ("duration", "init_from", "scenario_file"):
+            p.add_argument(flag, type=float if f.name == "duration" else str, default=default, help=doc,
+                           metavar="PATH" if f.name != "duration" else None)  # fmt: skip
         elif isinstance(default, int):
-            p.add_argument(flag, type=lambda s: int(float(s)), default=default, help=doc)
+            p.add_argument(flag, type=_int_arg, default=default, help=doc)
         elif isinstance(default, float):
             p.add_argument(flag, type=float, default=default, help=doc)
         else:
@@ -678,13 +796,65 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     p.add_argument("--export", default=None, help="also copy the exported policy.npz here")
     p.add_argument("--curve", default=None, help="also copy curve.csv here")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of user errors")
     return p
 
 
+def preflight(cfg: TrainConfig, resume: bool) -> TrainConfig:
+    """Every check of a user's request that needs no training: raises UsageError (one line) on the first
+    problem. Returns the config the run will use (with ``resume``, the run's own, as :func:`train` does)."""
+    out = cfg.out_dir
+    if resume:
+        ckpt = os.path.join(out, CHECKPOINT_DIR)
+        state = os.path.join(ckpt, "state.json")
+        if not os.path.exists(state):
+            raise UsageError(f"--resume: no checkpoint in {out} ({state} does not exist); start the run without "
+                             f"--resume, or give the --out of an interrupted run")  # fmt: skip
+        for name in ("model.zip", "vecnormalize.pkl"):
+            if not os.path.exists(os.path.join(ckpt, name)):
+                raise UsageError(f"--resume: the checkpoint in {ckpt} is incomplete ({name} is missing)")
+        try:
+            with open(os.path.join(out, "config.json")) as fh:
+                saved = TrainConfig.from_json(json.load(fh))
+            with open(state) as fh:
+                int(json.load(fh)["num_timesteps"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise UsageError(f"--resume: cannot read the run's config.json / state.json in {out}: {exc}") from None
+        cfg = dataclasses.replace(saved, total_timesteps=cfg.total_timesteps, out_dir=out,
+                                  progress_bar=cfg.progress_bar, verbose=cfg.verbose)  # fmt: skip
+    if cfg.init_from and not resume:
+        for name in ("model.zip", "vecnormalize.pkl"):
+            if not os.path.exists(os.path.join(cfg.init_from, name)):
+                raise UsageError(f"--init-from {cfg.init_from}: {name} is missing (a finished training run "
+                                 f"directory is expected)")  # fmt: skip
+    if cfg.scenario_file is not None and not os.path.isfile(cfg.scenario_file):
+        raise UsageError(f"--scenario-file {cfg.scenario_file}: no such file")
+    try:
+        ec = cfg.env_config()  # scenario names, the random family's values, a scenario file's contents
+    except (ValueError, TypeError) as exc:
+        raise UsageError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+    if cfg.single and ec.n_followers != 1:
+        raise UsageError("--single needs a registered scenario or a scenario file")
+    return cfg
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
-    cfg = TrainConfig(**kw)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in argv
+    prog = "python -m agents.train"
+    try:
+        args = build_parser().parse_args(argv)
+        kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if hasattr(args, f.name)}
+        try:
+            cfg = TrainConfig(**kw)
+        except (ValueError, TypeError) as exc:
+            raise UsageError(str(exc)) from None
+        preflight(cfg, args.resume)
+    except UsageError as exc:
+        if debug:
+            raise
+        print(f"{prog}: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
+        return 2
     t0 = time.perf_counter()
     out = train(cfg, resume=args.resume)
     print(f"run {out}: {time.perf_counter() - t0:.1f} s wall this session", flush=True)
