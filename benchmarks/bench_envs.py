@@ -4,7 +4,8 @@ Prints in one run:
 
 (a) single-env PettingZoo parallel API, env-steps/s: ours (``F2-1``, 4 followers, a
     LyapunovFollower command computed from the observations every step, i.e. policy cost
-    included) vs MPE2 ``simple_spread_v3`` with N = 6 agents and random actions
+    included) vs MPE2 ``simple_spread`` (``simple_spread_v4`` in mpe2 >= 1.2, else ``_v3``) with N = 6 agents
+    and random actions
     (``action_space(agent).sample()``). Target ratio >= 5x.
 (b) batched agent-steps/s at B = 1024: ours (``FormationBatch``, random scenario family,
     5 followers, uniform random actions, ended envs reset in place) vs VMAS ``simple_spread``
@@ -14,13 +15,15 @@ Prints in one run:
 
 agent-steps = envs x agents x steps; an env-step advances one environment by one control
 period (ours: 0.02 s = 2 RK4 substeps of every vehicle; MPE/VMAS: one physics step of 0.1 s).
-Every number is the best of ``--repeats`` timed windows of ``--seconds`` each, after warm-up; the
-two sides of a comparison are timed in alternation, so a varying machine load hits both.
+Each comparison is ``--rounds`` rounds after warm-up; a round times each side for a fixed number of
+steps (calibrated once to about ``--seconds``), A then B, so a varying machine load hits both sides
+of a round alike. Printed: each side's median rate, and the median of the per-round ratios with
+their range (min-max), the spread that shows how much the load moved the figure.
 (b) is printed three ways: one thread each side (numba.set_num_threads(1), torch.set_num_threads(1));
 the issue's setting, torch limited to one thread and ours as shipped (batches of >= 64 envs run on
 every numba thread); and every core each side (VMAS on CPU does not gain from a second thread).
 
-Usage: ``python benchmarks/bench_envs.py [--seconds 1.5] [--repeats 2] [--quick]``
+Usage: ``python benchmarks/bench_envs.py [--seconds 0.5] [--rounds 7] [--quick]``
 (needs the ``bench`` extra: ``pip install mpe2 vmas``).
 """
 
@@ -46,21 +49,39 @@ from auvform_env.batch import EnvConfig, FormationBatch  # noqa: E402
 from baselines.brains import LyapunovFollower  # noqa: E402
 
 
-def timed(step, seconds, repeats):
-    """Best rate (calls/s) of ``step()`` over ``repeats`` windows of about ``seconds`` each."""
-    best = 0.0
-    for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
-        deadline = t0 + seconds
-        while True:
-            for _ in range(8):
-                step()
-            n += 8
-            t = time.perf_counter()
-            if t >= deadline:
-                break
-        best = max(best, n / (t - t0))
-    return best
+def calibrate(step, seconds):
+    """Number of ``step()`` calls (a multiple of 8) that takes about ``seconds``."""
+    n, t0 = 0, time.perf_counter()
+    while True:
+        for _ in range(8):
+            step()
+        n += 8
+        t = time.perf_counter()
+        if t - t0 >= min(seconds, 0.25):
+            break
+    return max(8, int(round(n * seconds / (t - t0) / 8)) * 8)
+
+
+def timed_steps(step, n):
+    """Rate (calls/s) of ``n`` calls of ``step()``."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    return n / (time.perf_counter() - t0)
+
+
+class Comparison:
+    """Per-round rates of several sides timed in alternation; ``ratio()`` is the median per-round ratio."""
+
+    def __init__(self, rates):
+        self.rates = np.asarray(rates, dtype=float)  # (rounds, sides)
+
+    def __getitem__(self, i):
+        return float(np.median(self.rates[:, i]))
+
+    def ratio(self, i=0, j=1):
+        r = self.rates[:, i] / self.rates[:, j]
+        return float(np.median(r)), float(r.min()), float(r.max())
 
 
 # ---------------------------------------------------------------------------- (a) single env
@@ -82,10 +103,21 @@ def ours_parallel():
     return step, 1
 
 
-def mpe_parallel():
-    from mpe2 import simple_spread_v3
+def mpe_spread_module():
+    """(module, name): mpe2 1.2 renamed ``simple_spread_v3`` to ``simple_spread_v4``; take whichever exists."""
+    import importlib
 
-    env = simple_spread_v3.parallel_env(N=6, max_cycles=500, continuous_actions=False)
+    for name in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            return importlib.import_module(f"mpe2.{name}"), name
+        except ImportError:
+            continue
+    raise ImportError("mpe2 has neither simple_spread_v4 nor simple_spread_v3")
+
+
+def mpe_parallel():
+    module, _ = mpe_spread_module()
+    env = module.parallel_env(N=6, max_cycles=500, continuous_actions=False)
     env.reset(seed=0)
     for a in env.possible_agents:
         env.action_space(a).seed(0)
@@ -149,14 +181,13 @@ def vmas_batch(num_envs, n_agents):
     return step, num_envs * n_agents
 
 
-def compare(builders, seconds, repeats):
-    """Rates of several (step, scale) builders, timed in alternation (fair under a varying machine load)."""
+def compare(builders, seconds, rounds):
+    """Rates of several (step, scale) builders: ``rounds`` rounds, each side a fixed number of steps per round
+    (about ``seconds``), the sides in turn within a round (fair under a varying machine load)."""
     made = [b() for b in builders]
-    best = [0.0] * len(made)
-    for _ in range(repeats):
-        for i, (step, scale) in enumerate(made):
-            best[i] = max(best[i], timed(step, seconds, 1) * scale)
-    return best
+    counts = [calibrate(step, seconds) for step, _ in made]
+    rates = [[timed_steps(step, n) * scale for (step, scale), n in zip(made, counts)] for _ in range(rounds)]
+    return Comparison(rates)
 
 
 def fmt(x):
@@ -168,11 +199,13 @@ def fmt(x):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--seconds", type=float, default=1.5, help="length of one timed window (s)")
-    p.add_argument("--repeats", type=int, default=2, help="timed windows per measurement (best is kept)")
-    p.add_argument("--quick", action="store_true", help="shorter windows and a smaller scaling table")
+    p.add_argument("--seconds", type=float, default=0.5, help="length of one side's timed window in a round (s)")
+    p.add_argument("--rounds", type=int, default=7, help="rounds per comparison (median and range reported)")
+    p.add_argument("--quick", action="store_true", help="shorter windows, 3 rounds and a smaller scaling table")
     args = p.parse_args(argv)
-    sec, rep = (0.5, 1) if args.quick else (args.seconds, args.repeats)
+    if not (args.seconds > 0 and args.rounds >= 1):
+        p.error("--seconds must be > 0 and --rounds >= 1")
+    sec, rep = (0.2, 3) if args.quick else (args.seconds, args.rounds)
 
     import mpe2
     import vmas
@@ -181,55 +214,56 @@ def main(argv=None):
         f"python {platform.python_version()}, numpy {np.__version__}, torch {torch.__version__} "
         f"({torch.get_num_threads()} thread), mpe2 {getattr(mpe2, '__version__', '?')}, "
         f"vmas {getattr(vmas, '__version__', '?')}, CPU {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores; best of {rep} x {sec:g} s"
+        f"{os.cpu_count()} cores; {rep} interleaved rounds of ~{sec:g} s per side, median ratio [min-max]"
     )
+    _, mpe_name = mpe_spread_module()
     rows = []
 
-    a_ours, a_mpe = compare([ours_parallel, mpe_parallel], sec, rep)
-    rows.append(("(a) single env, parallel API", "env-steps/s", "F2-1, N=4, Lyapunov", a_ours,
-                 "MPE2 simple_spread_v3 N=6", a_mpe))  # fmt: skip
+    a = compare([ours_parallel, mpe_parallel], sec, rep)
+    rows.append(("(a) single env, parallel API", "env-steps/s", "F2-1, N=4, Lyapunov", a, f"MPE2 {mpe_name} N=6"))
 
     import numba
 
     B = 1024
     cores = os.cpu_count() or 1
     numba.set_num_threads(1)
-    b_ours, b_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"(b) batched B={B}, 1 thread each", "agent-steps/s", "random family, N=5", b_ours,
-                 "VMAS simple_spread N=6", b_vmas))  # fmt: skip
+    b1 = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append((f"(b) batched B={B}, 1 thread each", "agent-steps/s", "random family, N=5", b1,
+                 "VMAS simple_spread N=6"))  # fmt: skip
     # the issue's setting: torch limited to one thread, ours as shipped (numba threads for B >= 64)
     numba.set_num_threads(cores)
-    bt_ours, bt_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"    ours {cores} threads, torch 1", "agent-steps/s", "random family, N=5", bt_ours,
-                 "VMAS simple_spread N=6", bt_vmas))  # fmt: skip
+    bt = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append((f"    ours {cores} threads, torch 1", "agent-steps/s", "random family, N=5", bt,
+                 "VMAS simple_spread N=6"))  # fmt: skip
     torch.set_num_threads(cores)
-    b2_ours, b2_vmas = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append((f"    {cores} threads each", "agent-steps/s", "random family, N=5", b2_ours,
-                 "VMAS simple_spread N=6", b2_vmas))  # fmt: skip
+    b2 = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append((f"    {cores} threads each", "agent-steps/s", "random family, N=5", b2, "VMAS simple_spread N=6"))
     torch.set_num_threads(1)
     numba.set_num_threads(1)
     # context, not a target: twice the integration work per step (the previous default, h = 5 ms)
-    b4_ours, b4_vmas = compare([lambda: ours_batch(B, 5, substeps=4), lambda: vmas_batch(B, 6)], sec, rep)
-    rows.append(("    (info) substeps=4, 1 thread", "agent-steps/s", "N=5, 4 RK4 steps/0.02 s", b4_ours,
-                 "VMAS simple_spread N=6", b4_vmas))  # fmt: skip
+    b4 = compare([lambda: ours_batch(B, 5, substeps=4), lambda: vmas_batch(B, 6)], sec, rep)
+    rows.append(("    (info) substeps=4, 1 thread", "agent-steps/s", "N=5, 4 RK4 steps/0.02 s", b4,
+                 "VMAS simple_spread N=6"))  # fmt: skip
     # (c) on every core
     numba.set_num_threads(cores)
     torch.set_num_threads(cores)
 
-    w = (30, 14, 22, 10, 26, 10, 8)
+    w = (30, 14, 22, 10, 26, 10, 22)
     line = "  ".join(f"{{:<{x}}}" for x in w)
     print()
-    print(line.format("benchmark", "unit", "ours", "rate", "reference", "rate", "ratio"))
+    print(line.format("benchmark", "unit", "ours", "median", "reference", "median", "ratio median [min-max]"))
     print(line.format(*("-" * x for x in w)))
-    for name, unit, what, ours, ref_name, ref in rows:
-        print(line.format(name, unit, what, fmt(ours), ref_name, fmt(ref), f"{ours / ref:.1f}x"))
+    for name, unit, what, cmp, ref_name in rows:
+        med, lo, hi = cmp.ratio()
+        print(line.format(name, unit, what, fmt(cmp[0]), ref_name, fmt(cmp[1]), f"{med:.1f}x [{lo:.1f}-{hi:.1f}]"))
     print(
         "ours per env-step: 2 RK4 substeps (8 RHS evaluations) of every vehicle, leader autopilot and Eq. 16 "
         "loops included; MPE2/VMAS: one integration step of point masses."
     )
-    targets = ((a_ours / a_mpe, 5.0, "(a) vs MPE2"), (bt_ours / bt_vmas, 3.0, "(b) vs VMAS, torch 1 thread"),
-               (b2_ours / b2_vmas, 3.0, "(b) all cores each"), (b_ours / b_vmas, 3.0, "(b) 1 thread each"))  # fmt: skip
-    print("targets: " + "; ".join(f"{n} {r:.1f}x {'>=' if r >= t else '<'} {t:g}x" for r, t, n in targets))
+    targets = ((a.ratio()[0], 5.0, "(a) vs MPE2"), (bt.ratio()[0], 3.0, "(b) vs VMAS, torch 1 thread"),
+               (b2.ratio()[0], 3.0, "(b) all cores each"), (b1.ratio()[0], 3.0, "(b) 1 thread each"))  # fmt: skip
+    print("targets (median ratios): " + "; ".join(f"{n} {r:.1f}x {'>=' if r >= t else '<'} {t:g}x"
+                                                  for r, t, n in targets))  # fmt: skip
 
     Bs = (1, 16, 256, 1024, 4096) if args.quick else (1, 16, 256, 1024, 4096, 16384)
     Ns = (1, 4, 16)
@@ -239,8 +273,8 @@ def main(argv=None):
     print(head)
     print("-" * len(head))
     for b in Bs:
-        s = min(sec, 1.0) if b >= 4096 else sec
-        r = compare([lambda n=n, b=b: ours_batch(b, n) for n in Ns], s, rep)
+        c = compare([lambda n=n, b=b: ours_batch(b, n) for n in Ns], sec, rep)
+        r = [c[i] for i in range(len(Ns))]
         print("  ".join([f"{b:>6}"] + [f"{fmt(x):>10}" for x in r] + [f"{fmt(r[1] / 4):>16}"]))
     return 0
 

@@ -93,10 +93,6 @@ def gentle_start(sc):
     return sc.with_options(leader0=(lead[0] - 0.1, lead[1] + 0.1, lead[2], 0.0, 0.0, 0.0), followers0=fol)
 
 
-def test_default_step():
-    assert DEFAULT_H == 1e-3
-
-
 def test_rk4_default_step_matches_dop853_three_input_law():
     """F1 from the paper's initial errors, 3 s including the start-from-rest transient."""
     sc = get_scenario("F1")

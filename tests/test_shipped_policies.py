@@ -1,0 +1,27 @@
+"""Each shipped policy still reaches its stated figure (agents/policies/README.md): a change to the env
+that breaks a policy fails here. F1 under the realistic limits, the scenario's full 60 s, steady RMS over
+the last third, through the evaluation path (``agents.evaluate.evaluate``); under a second each."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.evaluate import evaluate
+
+# controller -> stated F1@realistic steady RMS (m), agents/policies/README.md and the top-level README
+STATED = {"ppo": 0.0936, "residual": 0.000449}
+TOLERANCE = 0.10  # relative
+
+
+@pytest.mark.parametrize("controller", sorted(STATED))
+def test_shipped_policy_reaches_its_stated_f1_figure(controller):
+    (row,) = evaluate([controller], ["F1"], [0], limits="realistic")
+    assert row["duration_s"] == pytest.approx(60.0)
+    assert not row["terminated_early"] and not row["collision"] and not row["formation_lost"], row
+    stated = STATED[controller]
+    assert row["steady_rms_m"] == pytest.approx(stated, rel=TOLERANCE), (controller, row["steady_rms_m"], stated)
+
+
+def test_shipped_ppo_meets_the_target():
+    (row,) = evaluate(["ppo"], ["F1"], [0], limits="realistic")
+    assert row["steady_rms_m"] <= 0.10  # the issue's target for the plain PPO follower
