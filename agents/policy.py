@@ -16,7 +16,7 @@ every member's ``.npy`` header and refuses a file whose declared sizes exceed :d
 hidden layers contiguous, shapes chained from the observation size to the 3 actions, one known
 activation per hidden layer, every value finite, ``obs_var`` > 0, ``obs_clip`` > 0) and the metadata
 record. Every failure is a one-line ``ValueError`` naming the field. With ``config=`` (an
-:class:`~auvform_env.batch.EnvConfig`) it also refuses a policy trained for another action mode or
+:class:`~auvform_env.config.EnvConfig`) it also refuses a policy trained for another action mode or
 control period (:meth:`NumpyPolicy.check_compatible`).
 """
 
@@ -100,7 +100,8 @@ def _finite_number(x) -> bool:
 
 def validate_meta(meta, where: str = "policy") -> dict:
     """Check the metadata record's fields; returns it. Raises ValueError naming the field."""
-    from auvform_env.batch import ACTION_MODES, OBS_DIM
+    from auvform_env.config import ACTION_MODES
+    from auvform_env.observe import OBS_DIM
 
     if not isinstance(meta, dict):
         raise ValueError(f"{where}: meta must be a JSON object, got {type(meta).__name__}")
@@ -142,7 +143,7 @@ def validate_arrays(arrays: dict, meta: dict, where: str = "policy") -> int:
 
     Raises ValueError naming the offending array or field.
     """
-    from auvform_env.batch import OBS_DIM
+    from auvform_env.observe import OBS_DIM
 
     hidden = sorted(int(k[1:]) for k in arrays if k[:1] in "Wb" and k[1:].isdigit())
     n = max(hidden) + 1 if hidden else 0
@@ -338,8 +339,8 @@ class NumpyPolicy:
              config=None) -> NumpyPolicy:  # fmt: skip
         """Load ``path`` strictly (see the module docstring); every refusal is a one-line ValueError.
 
-        ``expected_layout`` (default: the installed :data:`auvform_env.batch.OBS_LAYOUT_VERSION`) is the
-        observation layout the file must declare. ``config`` (an :class:`~auvform_env.batch.EnvConfig`):
+        ``expected_layout`` (default: the installed :data:`auvform_env.observe.OBS_LAYOUT_VERSION`) is the
+        observation layout the file must declare. ``config`` (an :class:`~auvform_env.config.EnvConfig`):
         also refuse a policy whose action mode or control period differs from that env's
         (:meth:`check_compatible`).
         """
@@ -370,7 +371,7 @@ class NumpyPolicy:
         if layout != expected_layout:
             raise ValueError(
                 f"{path} was trained on observation layout {layout}, but layout {expected_layout} is expected "
-                f"(auvform_env.batch.OBS_LAYOUT_VERSION); retrain or export the policy for this layout"
+                f"(auvform_env.observe.OBS_LAYOUT_VERSION); retrain or export the policy for this layout"
             )
         pol = cls(arrays, meta, name=name, where=path)
         pol.path = path
@@ -381,7 +382,7 @@ class NumpyPolicy:
     def check_compatible(self, config) -> None:
         """Raise ValueError (one line, naming the field, the policy's value and the env's) unless this policy
         was made for ``config``'s observation layout, action mode and control period."""
-        from auvform_env.batch import OBS_LAYOUT_VERSION
+        from auvform_env.observe import OBS_LAYOUT_VERSION
 
         where = getattr(self, "path", None) or f"policy {self.name!r}"
         checks = (

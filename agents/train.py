@@ -162,7 +162,7 @@ class TrainConfig:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
         if not isinstance(self.random_options, dict):
             raise ValueError(f"random_options must be a JSON object of RandomSpec fields, got {self.random_options!r}")
-        from auvform_env.batch import RandomSpec
+        from auvform_env.random_family import RandomSpec
 
         known = [f.name for f in dataclasses.fields(RandomSpec)]
         known = [k for k in known if k != "n_followers"]  # its own flag
@@ -193,7 +193,7 @@ class TrainConfig:
         return load_scenario(self.scenario_file)
 
     def env_config(self):
-        """The :class:`~auvform_env.batch.EnvConfig` of the training environments."""
+        """The :class:`~auvform_env.config.EnvConfig` of the training environments."""
         from auvform_env.config import EnvConfig
         from auvform_env.random_family import RandomSpec
 

@@ -14,7 +14,7 @@ import pytest
 from numpy.lib import format as npf
 
 from agents.policy import MAX_TOTAL_BYTES, NumpyPolicy
-from auvform_env.batch import EnvConfig
+from auvform_env.config import EnvConfig
 
 POLICY_DIR = os.path.join(os.path.dirname(__file__), "..", "agents", "policies")
 SHIPPED = [os.path.join(POLICY_DIR, f) for f in ("ppo_velocity.npz", "residual_velocity.npz")]
