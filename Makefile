@@ -27,6 +27,8 @@ test: venv
 bench: venv
 	$(BIN)/pip install -q -e ".[bench]"
 	$(BIN)/python benchmarks/bench_core.py
+	$(BIN)/python benchmarks/bench_envs.py
+	$(BIN)/python benchmarks/bench_paths.py
 
 lint: venv
 	$(BIN)/ruff check --fix . && $(BIN)/ruff format --check . || true
