@@ -11,7 +11,8 @@ The file layout (``auvform scenarios --export F4`` prints a complete one)::
     name = "F4"                 # top-level keys: name, description, figure, duration, limits,
     leader0 = [x, y, phi, u, v, r]                      # current, leader0, followers0
     followers0 = [[x, y, phi, u, v, r], ...]            # one per slot
-    [path]                      # type = "radial" | "line" | "lissajous" | "waypoint", then its fields
+    [path]                      # type = "radial" | "line" | "lissajous" | "waypoint", then its fields;
+                                # or type = "python", class = "module:Class" (a user Path subclass)
     [[slots]]                   # rho_d, phibar, kappa, omega_s; one table per follower
     [[disturbances]]            # t0, t1, force = [F_u, F_v, tau_r]   (optional)
     [[param_changes]]           # t0, t1, factors = { m11 = 16.0, ... } (optional)
@@ -94,14 +95,46 @@ def _float(v) -> str:
     return _value(float(v), "")
 
 
+def _importable(cls) -> str | None:
+    """``module:QualName`` of a class that a later process can import, else None."""
+    mod, qual = getattr(cls, "__module__", ""), getattr(cls, "__qualname__", "")
+    if not mod or mod == "__main__" or "<locals>" in qual:
+        return None
+    return f"{mod}:{qual}"
+
+
 def _path_type(path) -> str:
     for name, cls in PATH_TYPES.items():
         if type(path) is cls:
             return name
+    if _importable(type(path)) and (dataclasses.is_dataclass(path) or not _init_takes_arguments(type(path))):
+        return "python"
     raise ValueError(
         f"cannot write a path of class {type(path).__name__} to a scenario file; "
-        f"the path types that can be written are {', '.join(f'{n} ({c.__name__})' for n, c in PATH_TYPES.items())}"
+        f"the path types that can be written are {', '.join(f'{n} ({c.__name__})' for n, c in PATH_TYPES.items())}, "
+        "and 'python': a Path subclass importable from a module (not __main__, not defined inside a function) "
+        "that is a dataclass or takes no constructor arguments"
     )
+
+
+def _init_takes_arguments(cls) -> bool:
+    import inspect
+
+    try:
+        sig = inspect.signature(cls)
+    except (TypeError, ValueError):
+        return True
+    return any(p.default is inspect.Parameter.empty and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+               for p in sig.parameters.values())  # fmt: skip
+
+
+def _path_lines(path) -> list:
+    ptype = _path_type(path)
+    lines = [f"type = {_str(ptype)}"]
+    if ptype == "python":
+        lines.append(f"class = {_str(_importable(type(path)))}  # imported when the file is loaded")
+        return lines + (_fields_lines(path, "path") if dataclasses.is_dataclass(path) else [])
+    return lines + _fields_lines(path, "path")
 
 
 def _fields_lines(obj, where: str) -> list:
@@ -113,7 +146,7 @@ def _fields_lines(obj, where: str) -> list:
 def to_toml(scenario: Scenario) -> str:
     """The scenario as a TOML document (every field; floats exact). See the module docstring."""
     s = scenario
-    ptype = _path_type(s.path)
+    path_lines = _path_lines(s.path)
     lines = [
         "# auvform scenario file: auvform_env.scenario_io.load_scenario(PATH), auvform simulate --scenario-file PATH",
         f"name = {_str(s.name)}",
@@ -129,8 +162,7 @@ def to_toml(scenario: Scenario) -> str:
         "]",
         "",
         "[path]",
-        f"type = {_str(ptype)}",
-        *_fields_lines(s.path, "path"),
+        *path_lines,
     ]
     for i, sl in enumerate(s.slots):
         lines += [
@@ -338,9 +370,33 @@ class _Reader:
         if "type" not in table:
             self.fail(key + ("type",), f"missing key; one of {', '.join(map(repr, PATH_TYPES))}")
         ptype = table["type"]
+        if ptype == "python":
+            return self.python_path(table, key)
         if not isinstance(ptype, str) or ptype not in PATH_TYPES:
-            self.fail(key + ("type",), f"unknown path type {_show(ptype)}; allowed: {', '.join(PATH_TYPES)}")
+            self.fail(key + ("type",), f"unknown path type {_show(ptype)}; allowed: {', '.join(PATH_TYPES)}, 'python'")
         return self.fields_of(PATH_TYPES[ptype], table, key, skip=("type",))
+
+    def python_path(self, table, key):
+        """``type = "python"``: ``class = "module:QualName"`` of a Path subclass, imported (this runs that
+        module's code, as importing it in Python would), built from the table's other keys."""
+        import importlib
+
+        spec = table.get("class")
+        if not isinstance(spec, str) or ":" not in spec:
+            self.fail(key + ("class",), f"must be 'module:ClassName' of a Path subclass, got {_show(spec)}")
+        mod, qual = spec.split(":", 1)
+        try:
+            obj = importlib.import_module(mod)
+            for part in qual.split("."):
+                obj = getattr(obj, part)
+        except (ImportError, AttributeError) as exc:
+            self.fail(key + ("class",), f"cannot import {spec!r}: {exc}")
+        if not (isinstance(obj, type) and issubclass(obj, references.Path)):
+            self.fail(key + ("class",), f"{spec!r} is not a Path subclass")
+        if dataclasses.is_dataclass(obj):
+            return self.fields_of(obj, table, key, skip=("type", "class"))
+        self.keys({k: v for k, v in table.items() if k not in ("type", "class")}, key, [])
+        return obj()
 
     def param_change(self, table, key):
         table = self.table(table, key)

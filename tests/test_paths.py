@@ -215,3 +215,47 @@ def test_place_followers_puts_control_points_at_the_offsets():
     np.testing.assert_allclose(c - pts, offs, atol=1e-12)
     with pytest.raises(ValueError, match="offsets must be one finite"):
         place_followers(lead, s.slots, offs[:3])
+
+
+USER_MODULE = '''
+import numpy as np
+from auvform_env.references import Path
+
+
+class FileEllipse(Path):
+    name = "file-ellipse"
+
+    def derivatives(self, t):
+        t = np.asarray(t, dtype=float)
+        e, s = np.cos(0.1 * t), np.sin(0.1 * t)
+        return (10 * e + 6j * s, 0.1 * (-10 * s + 6j * e), -0.01 * (10 * e + 6j * s), 0.001 * (10 * s - 6j * e))
+'''
+
+
+def test_user_path_scenario_file_round_trip(tmp_path, monkeypatch):
+    """A user Path subclass importable from a module is written as type = "python" and runs from the file."""
+    from auvform_env.scenario_io import load_scenario, save_scenario
+
+    (tmp_path / "user_paths_mod.py").write_text(USER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import user_paths_mod
+
+    s = on_path(user_paths_mod.FileEllipse())
+    save_scenario(s, tmp_path / "u.toml")
+    assert 'class = "user_paths_mod:FileEllipse"' in (tmp_path / "u.toml").read_text()
+    back = load_scenario(tmp_path / "u.toml")
+    assert type(back.path) is user_paths_mod.FileEllipse and back.followers0 == s.followers0
+    np.testing.assert_array_equal(_leader_run(back, 100), _leader_run(s, 100))
+    (tmp_path / "bad.toml").write_text((tmp_path / "u.toml").read_text().replace("FileEllipse", "Nope"))
+    with pytest.raises(ValueError, match=r"bad.toml:\d+: path.class: cannot import"):
+        load_scenario(tmp_path / "bad.toml")
+
+
+def test_waypoint_scenario_file_round_trip(tmp_path):
+    from auvform_env.scenario_io import load_scenario, save_scenario
+
+    s = on_path(WaypointPath.lawnmower(legs=2, length=20.0))
+    save_scenario(s, tmp_path / "w.toml")
+    back = load_scenario(tmp_path / "w.toml")
+    assert back == s
+    np.testing.assert_array_equal(_leader_run(back, 100), _leader_run(s, 100))
