@@ -379,7 +379,7 @@ def test_unknown_law_rmap_limits_and_names():
         simulate("F1", rmap="inverse", duration=0.1)
     with pytest.raises(ValueError, match=r"limits must be one of \['none', 'realistic'\], got 'tight'"):
         simulate("F1", limits="tight", duration=0.1)
-    with pytest.raises(ValueError, match=r"scenario must be one of \['F1'.*\], got 'F7'"):
+    with pytest.raises(ValueError, match=r"scenario must be a registered name \(F1, .*\.toml scenario file, got 'F7'"):
         simulate("F7")
     with pytest.raises(ValueError, match=r"h must be a positive step \(s\), got 0"):
         simulate("F1", h=0, duration=0.1)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from auvform_env.references import PATHS, REF_FIELDS, LinePath, Path, RadialPath, get_path
+from auvform_env.references import PATHS, REF_FIELDS, LinePath, Path, RadialPath, WaypointPath, get_path
 
 H = 1e-4  # central-difference step (s)
 T = np.linspace(0.0, 60.0, 241)
@@ -38,7 +38,13 @@ def central(path, t):
 
 @pytest.mark.parametrize("name", sorted(ALL_PATHS))
 def test_reference_derivatives_match_finite_differences(name):
+    """Exact within every smooth piece: a waypoint spline is C2, so its third derivative jumps at the waypoints
+    and a central difference straddling one errs by O(H x jump); samples within 2H of a waypoint are left out."""
     path = ALL_PATHS[name]
+    T = globals()["T"]
+    if isinstance(path, WaypointPath):
+        knots = path.compile(60.0).breaks
+        T = T[np.min(np.abs(T[:, None] - knots[None, :]), axis=1) > 2 * H]
     ref = path.reference(T)
     assert ref.shape == (len(T), 7)
     d = central(path, T)
@@ -123,13 +129,13 @@ def test_user_subclass_of_path_works():
 
 
 def test_path_validation():
-    with pytest.raises(ValueError, match=r"path must be one of \['circle', 'four-corner', 'sine', 'three-corner'\]"):
+    with pytest.raises(ValueError, match=r"path must be one of \['circle', 'ellipse', 'four-corner', 'lawnmower',"):
         get_path("square")
     with pytest.raises(ValueError, match=r"RadialPath\.R0 must exceed \|A\|"):
         RadialPath(R0=1.0, A=2.0)
     with pytest.raises(ValueError, match=r"RadialPath\.omega must be non-zero"):
         RadialPath(omega=0.0)
-    with pytest.raises(ValueError, match=r"RadialPath\.b must be finite"):
+    with pytest.raises(ValueError, match=r"RadialPath\.b must be a finite number, got nan"):
         RadialPath(b=math.nan)
     with pytest.raises(ValueError, match=r"LinePath\.speed must be > 0"):
         LinePath(speed=0.0)
