@@ -48,6 +48,7 @@ from .usage import ArgumentParser, UserError, run_cli
 CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "residual")
 POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
 SHIPPED = {"ppo": "ppo_{mode}.npz", "residual": "residual_{mode}.npz"}
+DEFAULT_SCENARIOS = "F1,disturbance,uncertainty"  # evaluate's --scenarios without --scenario-file
 
 
 def make_controller(name: str, config, policy_dir: str | None = None):
@@ -530,9 +531,9 @@ def _positive(x):
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="auvform evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list of names or NAME=FILE.npz")
-    p.add_argument("--scenarios", default="F1,disturbance,uncertainty",
-                   help="comma list (may be empty with --scenario-file); NAME@none / NAME@realistic overrides "
-                        "--limits for that scenario; random, random-N")  # fmt: skip
+    p.add_argument("--scenarios", default=None,
+                   help="comma list (default F1,disturbance,uncertainty, or none when --scenario-file is given); "
+                        "NAME@none / NAME@realistic overrides --limits for that one; random, random-N")  # fmt: skip
     p.add_argument("--scenario-file", action="append", default=[], metavar="PATH",
                    help="a .toml scenario file (repeatable), run after --scenarios; label: the file stem")  # fmt: skip
     p.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,1,5")
@@ -556,7 +557,8 @@ def _main(argv) -> int:
         seeds = parse_seeds(args.seeds)
         names = [c.strip() for c in args.controllers.split(",") if c.strip()]
         brains, _ = build_controllers(names, EnvConfig(limits=args.limits, action_mode=args.action_mode))
-        scen = [s.strip() for s in args.scenarios.split(",") if s.strip()] + list(args.scenario_file)
+        listed = args.scenarios if args.scenarios is not None else ("" if args.scenario_file else DEFAULT_SCENARIOS)
+        scen = [s.strip() for s in listed.split(",") if s.strip()] + list(args.scenario_file)
         resolve_specs(scen, args.limits)
         check_out_dir(args.out)
     except (ValueError, FileNotFoundError) as exc:

@@ -406,3 +406,18 @@ def test_cli_evaluate_then_report_end_to_end(tmp_path):
     assert len(results.read_rows(str(out / "episodes.csv"))) == 2
     assert sorted(os.listdir(out / "episodes")) == ["lyapunov-3in__F1@none__s0.npz", "lyapunov-3in__F1@none__s2.npz"]
     assert "figures/F1@none_errors.png" in (out / "report.md").read_text()
+
+
+def test_cli_scenario_files_alone_run_only_the_files(tmp_path):
+    """--scenario-file without --scenarios runs the files only; with --scenarios, both."""
+    from auvform_env.scenario_io import save_scenario
+
+    f = tmp_path / "mine.toml"
+    save_scenario(get_scenario("F1"), str(f))
+    base = ["--controllers", "lyapunov-3in", "--seeds", "0", "--duration", "0.3", "--scenario-file", str(f)]
+    proc = _cli("evaluate", *base, "--out", str(tmp_path / "a"), patch_episodes=False)
+    assert proc.returncode == 0, proc.stderr
+    assert [r["scenario"] for r in results.read_rows(str(tmp_path / "a" / "episodes.csv"))] == ["mine"]
+    proc = _cli("evaluate", *base, "--scenarios", "F1", "--out", str(tmp_path / "b"), patch_episodes=False)
+    assert proc.returncode == 0, proc.stderr
+    assert [r["scenario"] for r in results.read_rows(str(tmp_path / "b" / "episodes.csv"))] == ["F1", "mine"]
