@@ -34,6 +34,7 @@ from auvform_env.world import (
     disturbance_force,
     leader_rhs,
     plant_coefficients,
+    reference_at,
     vehicle_rates,
 )
 
@@ -143,6 +144,117 @@ def integrate(y0, ref, path_idx, world, law, gains, plant, limits, t0, h, n_step
                 break
 
 
+# Dormand-Prince 5(4) tableau (Hairer, Norsett & Wanner; scipy's RK45): c, a rows, 5th-order weights, error weights
+_DP_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
+_DP_A = (
+    (1 / 5, 0.0, 0.0, 0.0, 0.0, 0.0),
+    (3 / 40, 9 / 40, 0.0, 0.0, 0.0, 0.0),
+    (44 / 45, -56 / 15, 32 / 9, 0.0, 0.0, 0.0),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0.0, 0.0),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656, 0.0),
+    (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84),
+)
+_DP_E = (71 / 57600, 0.0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40)
+
+
+@kernel
+def integrate_adaptive(y0, world, law, gains, plant, limits, t_rec, edges, rtol, atol, h0, hmin, hmax, Y, AUX, div_t,
+                       n_acc, n_rej):  # fmt: skip
+    """Adaptive Dormand-Prince 5(4) of :func:`env_rhs` for B environments (compiled, no Python per step).
+
+    Steps land on every record time t_rec (R,) and never cross a window edge (edges (B, E), +inf padded):
+    each step reads the window inputs at its midpoint, so the plant switches exactly at the edges.
+    Local error control (scipy's RMS norm, atol + rtol |y|) shrinks the step at the closed loop's
+    discontinuities (e_phi wraps, command saturation) instead of stepping across them. The reference is
+    the compiled path (world.reference_at). Records Y (B, R, S), AUX (B, R, N + 1, 10) at t_rec, with the
+    window inputs just after t (as :func:`integrate`); div_t[b] is the time of blow-up (or at which the step
+    control asks for a step below hmin: a singular right-hand side), else NaN; n_acc / n_rej count accepted
+    and rejected steps. The reference is the compiled path: a user path's fitted quintics (within their
+    ``fit_error``) where RK4 reads the path itself.
+    """
+    nb, ns = y0.shape
+    slots, pwin, dwin, cur_a = world.slots, world.pwin, world.dwin, world.cur
+    n = slots.shape[1]
+    c_nom, fmax, vmax = plant, limits.force, limits.speed
+    k = np.empty((7, ns))
+    yt = np.empty(ns)
+    y = np.empty(ns)
+    y5 = np.empty(ns)
+    aux = np.empty((n + 1, N_AUX))
+    for b in range(nb):
+        for i in range(ns):
+            y[i] = y0[b, i]
+        div_t[b] = np.nan
+        n_acc[b] = 0
+        n_rej[b] = 0
+        cur = (cur_a[b, 0], cur_a[b, 1])
+        t = t_rec[0]
+        h = h0
+        ok = True
+        rejected = False
+        for rec in range(t_rec.shape[0]):
+            t_target = t_rec[rec]
+            while ok and t < t_target:
+                te = t_target
+                for j in range(edges.shape[1]):
+                    if t < edges[b, j] < te:
+                        te = edges[b, j]
+                land = h >= te - t
+                hh = te - t if land else h
+                tm = t + 0.5 * hh
+                c_pl = plant_coefficients(tm, c_nom, pwin, b)
+                fd = disturbance_force(tm, dwin, b)
+                for s in range(7):
+                    ts = t + _DP_C[s] * hh
+                    for i in range(ns):
+                        acc = y[i]
+                        for q in range(s):
+                            acc += hh * _DP_A[s - 1][q] * k[q, i]
+                        yt[i] = acc
+                    if s == 6:
+                        for i in range(ns):
+                            y5[i] = yt[i]
+                    env_rhs(ts, yt, k[s], aux, reference_at(ts, b, world), slots, b, law, gains, c_nom, c_pl, fd,
+                            cur, fmax, vmax)  # fmt: skip
+                err = 0.0
+                for i in range(ns):
+                    e = 0.0
+                    for q in range(7):
+                        e += _DP_E[q] * k[q, i]
+                    sc = atol + rtol * max(abs(y[i]), abs(y5[i]))
+                    err += (hh * e / sc) ** 2
+                err = np.sqrt(err / ns)
+                if err <= 1.0:
+                    n_acc[b] += 1
+                    t = te if land else t + hh
+                    for i in range(ns):
+                        y[i] = y5[i]
+                        if not (abs(y[i]) < BLOWUP):
+                            ok = False
+                    if not ok:
+                        div_t[b] = t
+                    fac = 10.0 if err == 0.0 else min(10.0, 0.9 * err**-0.2)
+                    if rejected:  # no growth right after a rejection (Hairer, Norsett & Wanner II.4)
+                        fac = min(fac, 1.0)
+                    rejected = False
+                    h = min(hmax, max(h, hh * fac) if land else hh * fac)
+                else:
+                    rejected = True
+                    n_rej[b] += 1
+                    h = hh * max(0.2, 0.9 * err**-0.2) if err == err else 0.2 * hh  # NaN: shrink
+                    if h < hmin:
+                        ok = False
+                        div_t[b] = t
+            if not ok:
+                break
+            env_rhs(t, y, yt, aux, reference_at(t, b, world), slots, b, law, gains, c_nom,
+                    plant_coefficients(t + EDGE_TOL, c_nom, pwin, b), disturbance_force(t + EDGE_TOL, dwin, b), cur,
+                    fmax, vmax)  # fmt: skip
+            for i in range(ns):
+                Y[b, rec, i] = y[i]
+            AUX[b, rec] = aux
+
+
 @kernel
 def _env_rhs_compiled(t, y, ref_a, world, law, gains, plant, limits):
     """:func:`env_rhs` of env 0 at (t, y), compiled, for scipy's solve_ivp."""
@@ -158,6 +270,22 @@ def _env_rhs_compiled(t, y, ref_a, world, law, gains, plant, limits):
 # ----------------------------------------------------------------------------- Python API
 
 DEFAULT_H = 1e-3  # s; RK4 at 1e-2 s blows up in the start-from-rest transient (ERRATA)
+ADAPTIVE = "adaptive"  # h = ADAPTIVE: integrate_adaptive (Dormand-Prince 5(4)) instead of fixed-step RK4
+ADAPTIVE_TOL = 1e-10  # rtol = atol of the adaptive integrator
+ADAPTIVE_HMIN = 1e-10  # s; a smaller step is reported as divergence (diverged_time)
+# h = None: the law's default. RK4 at 1 ms is 4e-8 m from a tight DOP853 solution with the three-input law,
+# but the paper law's e_phi wraps while its followers spin in the start-from-rest transient (each wrap a jump
+# of 2 pi g3/a in r_c): a fixed step is then first-order there (7e-4-2.6e-3 m off at 1 ms, 7e-5-2e-4 m at
+# 0.1 ms), and the adaptive step is as close as RK4 is for the three-input law (README, "Integration accuracy").
+DEFAULT_STEP = {"three-input": DEFAULT_H, "paper": ADAPTIVE}
+
+
+def default_step(law: str):
+    """The integration step ``simulate`` uses for ``law`` when ``h`` is None: a float (RK4) or ADAPTIVE."""
+    from .lyapunov import law_code
+
+    law_code(law)
+    return DEFAULT_STEP[law]
 
 
 def _pack_closed_loop(scenarios, rmap: str, limits: str | None, leader_recovery: bool = False):
@@ -180,13 +308,16 @@ def simulate_batch(
     rmap="robust",
     limits=None,
     duration=None,
-    h=DEFAULT_H,
+    h=None,
     record_dt=0.01,
     leader_recovery=False,
 ):
     """Simulate several scenarios (same number of followers) with the analytic controllers.
 
     Returns a list of :class:`~auvform_env.trajectory.Trajectory`, one per scenario.
+    ``h``: None for the law's default (:data:`DEFAULT_STEP`: RK4 at 1 ms for the three-input law, the
+    adaptive step for the paper law), a float for fixed-step RK4 at that step, or ``"adaptive"`` for
+    :func:`integrate_adaptive` (info gets ``tol``, ``steps_accepted``, ``steps_rejected``).
     ``limits`` overrides each scenario's own (``"none"`` or ``"realistic"``). ``leader_recovery``
     turns on the world leader's heading recovery (off here, to reproduce the paper's law; on in
     the environments); see :func:`auvform_env.control.leader_recovery_law`.
@@ -194,32 +325,56 @@ def simulate_batch(
     from auvform_env.trajectory import Trajectory
 
     scenarios = list(scenarios)
-    if not (h > 0 and np.isfinite(h)):
-        raise ValueError(f"h must be a positive step (s), got {h!r}")
-    rec_every = max(1, int(round(record_dt / h)))
+    from .lyapunov import law_code
+
+    law_c = law_code(law)
+    if h is None:
+        h = default_step(law)
+    adaptive = isinstance(h, str) and h == ADAPTIVE
+    if not adaptive and not (isinstance(h, (int, float)) and h > 0 and np.isfinite(h)):
+        raise ValueError(f"h must be a positive step (s), {ADAPTIVE!r} or None, got {h!r}")
     duration = float(duration if duration is not None else scenarios[0].duration)
     if not duration > 0:
         raise ValueError(f"duration must be > 0 (s), got {duration!r}")
-    n_steps = int(round(duration / h))
-    from .lyapunov import law_code
-
     p, y0 = _pack_closed_loop(scenarios, rmap, limits, leader_recovery)
-    law_c = law_code(law)
     paths, path_idx = [], np.empty(len(scenarios), dtype=np.int64)
     for b, s in enumerate(scenarios):
         if s.path not in paths:
             paths.append(s.path)
         path_idx[b] = paths.index(s.path)
-    tg = np.arange(2 * n_steps + 1) * (0.5 * h)
-    ref = np.stack([pth.reference(tg) for pth in paths])
     nb, ns = y0.shape
     n = scenarios[0].n_followers
-    n_rec = n_steps // rec_every + 1
+    if adaptive:
+        if not (record_dt > 0 and np.isfinite(record_dt)):
+            raise ValueError(f"record_dt must be > 0 (s), got {record_dt!r}")
+        n_rec = int(np.floor(duration / record_dt + 1e-9)) + 1
+        t = np.arange(n_rec) * record_dt
+        ref = np.stack([pth.reference(t) for pth in paths])
+        rec_every = 1
+    else:
+        rec_every = max(1, int(round(record_dt / h)))
+        n_steps = int(round(duration / h))
+        tg = np.arange(2 * n_steps + 1) * (0.5 * h)
+        ref = np.stack([pth.reference(tg) for pth in paths])
+        n_rec = n_steps // rec_every + 1
+        t = np.arange(n_rec) * rec_every * h
     Y = np.full((nb, n_rec, ns), np.nan)
     AUX = np.full((nb, n_rec, n + 1, N_AUX), np.nan)
     div_t = np.full(nb, np.nan)
-    integrate(y0, ref, path_idx, p.world, law_c, p.gains, p.plant, p.limits, 0.0, h, n_steps, rec_every, Y, AUX, div_t)
-    t = np.arange(n_rec) * rec_every * h
+    steps = None
+    if adaptive:
+        edges = np.full((nb, max(1, 2 * (p.world.pwin.shape[1] + p.world.dwin.shape[1]))), np.inf)
+        for b in range(nb):
+            e = np.concatenate([p.world.pwin[b, :, :2].ravel(), p.world.dwin[b, :, :2].ravel()])
+            e = e[np.isfinite(e)]
+            edges[b, : len(e)] = e
+        n_acc, n_rej = np.zeros(nb, dtype=np.int64), np.zeros(nb, dtype=np.int64)
+        integrate_adaptive(y0, p.world, law_c, p.gains, p.plant, p.limits, t, edges, ADAPTIVE_TOL, ADAPTIVE_TOL,
+                           1e-4, ADAPTIVE_HMIN, 0.1, Y, AUX, div_t, n_acc, n_rej)  # fmt: skip
+        steps = np.stack([n_acc, n_rej], axis=1)
+    else:
+        integrate(y0, ref, path_idx, p.world, law_c, p.gains, p.plant, p.limits, 0.0, h, n_steps, rec_every, Y, AUX,
+                  div_t)  # fmt: skip
     out = []
     for b, s in enumerate(scenarios):
         veh = np.concatenate([Y[b, :, None, 0:6], Y[b, :, 6:].reshape(n_rec, n, 7)[:, :, :6]], axis=1)
@@ -234,7 +389,7 @@ def simulate_batch(
                 forces=AUX[b, :, :, 3:6],
                 errors=AUX[b, :, :, 6:9],
                 lyapunov=AUX[b, :, :, 9],
-                ref=ref[path_idx[b], :: 2 * rec_every],
+                ref=ref[path_idx[b]] if adaptive else ref[path_idx[b], :: 2 * rec_every],
                 slots=p.world.slots[b].copy(),
                 a=s.gains.a,
                 diverged_time=None if np.isnan(div_t[b]) else float(div_t[b]),
@@ -243,6 +398,8 @@ def simulate_batch(
                     "rmap": rmap,
                     "limits": s.limits if limits is None else limits,
                     "h": h,
+                    **({} if steps is None else {"tol": ADAPTIVE_TOL, "steps_accepted": int(steps[b, 0]),
+                                                 "steps_rejected": int(steps[b, 1])}),
                     "phi_ref": Y[b, :, 6:].reshape(n_rec, n, 7)[:, :, 6],
                 },
             )
@@ -256,7 +413,7 @@ def simulate(
     rmap="robust",
     limits=None,
     duration=None,
-    h=DEFAULT_H,
+    h=None,
     record_dt=0.01,
     leader_recovery=False,
 ):

@@ -10,9 +10,26 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from auvform_env.formation import (
+    formation_error,
+    formation_error_rate,
+    leader_feedforward,
+    leader_feedforward_rate,
+    slot,
+)
 from auvform_env.references import Path
-from auvform_env.scenarios import PAPER_SCENARIOS, SCENARIOS, Scenario, Slot, get_scenario
-from baselines.closed_loop import DEFAULT_H, closed_loop_rhs, simulate, simulate_batch
+from auvform_env.scenarios import PAPER_SCENARIOS, SCENARIOS, Disturbance, ParamChange, Scenario, Slot, get_scenario
+from auvform_env.world import N_AUX, command_force, disturbance_force, leader_rhs, plant_coefficients, vehicle_rates
+from baselines.closed_loop import (
+    ADAPTIVE,
+    DEFAULT_H,
+    _pack_closed_loop,
+    closed_loop_rhs,
+    default_step,
+    simulate,
+    simulate_batch,
+)
+from baselines.lyapunov import follower_law, follower_law_rate, law_code
 
 LAWS = ["three-input", "paper"]
 TOL = 0.05  # m, "converged"
@@ -76,6 +93,32 @@ def reference_solution(sc, law, duration=3.0):
     return ivp_states(sol, sc.n_followers)
 
 
+def segment_scenario(sc, ta, tb):
+    """sc with the windows active on (ta, tb) made permanent and the others dropped."""
+    tm = 0.5 * (ta + tb)
+    return sc.with_options(
+        disturbances=tuple(Disturbance(0.0, 1e9, w.force) for w in sc.disturbances if w.t0 <= tm < w.t1),
+        param_changes=tuple(ParamChange(0.0, 1e9, w.factors) for w in sc.param_changes if w.t0 <= tm < w.t1),
+    )
+
+
+def window_aware_reference(sc, law, duration, limits=None, tol=1e-10):
+    """DOP853 (rtol = atol = tol) of closed_loop_rhs, integrated piecewise between window edges, so that the
+    plant switches exactly at each edge (as the compiled integrators do); states every 0.01 s."""
+    inner = {e for w in windows(sc) for e in w if 0.0 < e < duration}
+    edges = sorted({0.0, duration, *inner})
+    y, out = None, []
+    for ta, tb in zip(edges[:-1], edges[1:]):
+        f, y0 = closed_loop_rhs(segment_scenario(sc, ta, tb), law=law, limits=limits)
+        y = y0 if y is None else y
+        t_eval = np.round(np.arange(round(ta / 0.01), round(tb / 0.01) + 1) * 0.01, 10)
+        sol = solve_ivp(f, (ta, tb), y, method="DOP853", rtol=tol, atol=tol, t_eval=t_eval)
+        assert sol.status == 0
+        y = sol.y[:, -1]
+        out.append(ivp_states(sol, sc.n_followers)[0 if not out else 1 :])
+    return np.concatenate(out)
+
+
 def gentle_start(sc):
     """F1 slots, every vehicle at rest 0.1-0.2 m off: no heading wrap in the transient."""
     lead = sc.path.reference(0.0)
@@ -95,6 +138,36 @@ def gentle_start(sc):
 
 def test_default_step():
     assert DEFAULT_H == 1e-3
+    assert default_step("three-input") == DEFAULT_H and default_step("paper") == ADAPTIVE
+    assert simulate("F1", duration=0.1).info["h"] == DEFAULT_H
+    tr = simulate("F1", law="paper", duration=0.1)
+    assert tr.info["h"] == ADAPTIVE and tr.info["tol"] == 1e-10 and tr.info["steps_accepted"] > 0
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_default_integrator_matches_window_aware_dop853(law):
+    """Each law's default integrator against DOP853 (rtol = atol = 1e-10) on the same RHS, integrated piecewise
+    between the window edges: F1 over its transient, and the disturbance case through its 20-25 s window.
+
+    Three-input law: RK4 at 1 ms, measured 4.7e-8 m (F1 and the disturbance case, in the start transient).
+    Paper law: adaptive Dormand-Prince 5(4) at rtol = atol = 1e-10, measured 7.7e-9 m; RK4 at 1 ms is
+    7.2e-4 m off (first-order across the e_phi wraps) and 6.6e-5 m at 0.1 ms.
+    """
+    sc = get_scenario("F1")
+    ref = window_aware_reference(sc, law, 3.0)
+    e = np.linalg.norm(stack_states(simulate(sc, law=law, duration=3.0))[..., :2] - ref[..., :2], axis=-1)
+    assert e.max() < 1e-7
+    if law == "paper":
+        e_rk4 = np.linalg.norm(stack_states(simulate(sc, law=law, duration=3.0, h=DEFAULT_H))[..., :2] - ref[..., :2],
+                               axis=-1)  # fmt: skip
+        assert e_rk4.max() > 1e-4  # measured 7.2e-4 m
+    sc = get_scenario("disturbance")
+    ref = window_aware_reference(sc, law, 26.0)
+    tr = simulate(sc, law=law, duration=26.0)
+    e = np.linalg.norm(stack_states(tr)[..., :2] - ref[..., :2], axis=-1)
+    assert e.max() < 1e-7  # measured 4.7e-8 m (three-input), 7.7e-9 m (paper)
+    win = (tr.t >= 20.0) & (tr.t <= 26.0)
+    assert e[win].max() < 1e-8  # through the window: the plant switches at the same instants
 
 
 def test_rk4_default_step_matches_dop853_three_input_law():
@@ -114,21 +187,22 @@ def test_rk4_default_step_matches_dop853_three_input_law():
     assert errs[1e-2][..., :2].max() > 1e3 * e[..., :2].max()
 
 
-def test_rk4_default_step_matches_dop853_paper_law():
-    """The Eq. 27/28 law: e_phi wraps while the followers spin (r_c ~ 500 rad/s) in the first instants.
+def test_rk4_at_one_millisecond_is_first_order_with_the_paper_law():
+    """Why the paper law's default is the adaptive step. The Eq. 27/28 law: e_phi wraps while the followers
+    spin (r_c ~ 500 rad/s) in the first instants.
 
     Each wrap is a jump of 2 pi g3/a in r_c, which costs a fixed step first-order accuracy there; from a
     gentle start (no wrap) the agreement is as tight as for the three-input law.
     """
     sc = get_scenario("F1")
     ref = reference_solution(sc, "paper")
-    tr = simulate(sc, law="paper", duration=3.0)
+    tr = simulate(sc, law="paper", duration=3.0, h=DEFAULT_H)
     e = np.abs(stack_states(tr) - ref)
     assert e[..., :2].max() < 5e-3  # measured 6.9e-4 m
     assert e[50:, :, :2].max() < 1e-4  # measured 2.3e-5 m after 0.5 s
     gentle = gentle_start(sc)
     ref_g = reference_solution(gentle, "paper")
-    e_g = np.abs(stack_states(simulate(gentle, law="paper", duration=3.0)) - ref_g)
+    e_g = np.abs(stack_states(simulate(gentle, law="paper", duration=3.0, h=DEFAULT_H)) - ref_g)
     assert e_g[..., :2].max() < 1e-6  # measured 7.5e-8 m
 
 
@@ -383,9 +457,9 @@ def test_unknown_law_rmap_limits_and_names():
         simulate("F1", rmap="inverse", duration=0.1)
     with pytest.raises(ValueError, match=r"limits must be one of \['none', 'realistic'\], got 'tight'"):
         simulate("F1", limits="tight", duration=0.1)
-    with pytest.raises(ValueError, match=r"scenario must be one of \['F1'.*\], got 'F7'"):
+    with pytest.raises(ValueError, match=r"scenario must be a registered name \(F1, .*\), .*got 'F7'"):
         simulate("F7")
-    with pytest.raises(ValueError, match=r"h must be a positive step \(s\), got 0"):
+    with pytest.raises(ValueError, match=r"h must be a positive step \(s\), 'adaptive' or None, got 0"):
         simulate("F1", h=0, duration=0.1)
     with pytest.raises(ValueError, match=r"duration must be > 0 \(s\), got -1"):
         simulate("F1", duration=-1)
@@ -396,3 +470,128 @@ def test_unknown_law_rmap_limits_and_names():
 def test_batch_needs_equal_follower_counts():
     with pytest.raises(ValueError, match=r"same number of followers"):
         simulate_batch([get_scenario("F1"), get_scenario("F4")], duration=0.1)
+
+
+# ----------------------------------------------------------------------------- two conventions that matter
+
+
+def python_rhs(sc, law, t_window, nominal_leader_acceleration=False, unwrapped_ephi=False):
+    """A plain-Python copy of closed_loop.env_rhs (window inputs read at t_window) with two switches:
+
+    ``nominal_leader_acceleration``: Eq. 26's feedforward rate (L1', L2') and V_c' use the path's reference
+    acceleration (u_d', 0, r_d') instead of the leader's actual (u', v', r') = dy[3:6];
+    ``unwrapped_ephi``: e_phi = phi_i^d - phi_i without wrapping to (-pi, pi].
+    Returns f(t, y, aux=None) (aux[j + 1, 6:9] gets follower j's e) and y0.
+    """
+    p, y0 = _pack_closed_loop([sc], "robust", None)
+    g, c_nom, w = p.gains, p.plant, p.world
+    fmax, vmax = p.limits.force, p.limits.speed
+    lc, n = law_code(law), sc.n_followers
+    c_pl = plant_coefficients(t_window, c_nom, w.pwin, 0)
+    fd = disturbance_force(t_window, w.dwin, 0)
+    cur = (w.cur[0, 0], w.cur[0, 1])
+    g1, g2, g3, a = g.g1, g.g2, g.g3, g.a
+
+    def f(t, y, aux=None):
+        ref = tuple(float(v) for v in sc.path.reference(np.array(float(t))))
+        dy = np.empty_like(y)
+        aux = np.empty((n + 1, N_AUX)) if aux is None else aux
+        leader_rhs(y, dy, aux, ref, g, c_nom, c_pl, fd, cur, fmax, vmax)
+        x, yl, phi, u, v, r = y[:6]
+        du, dv, dr = (ref[5], 0.0, ref[6]) if nominal_leader_acceleration else (dy[3], dy[4], dy[5])
+        for j in range(n):
+            o = 6 + 7 * j
+            xi, yi, phii, ui, vi, ri, phiref = y[o : o + 7]
+            rho_d, phibar, kappa, omega_s = w.slots[0, j]
+            phi_d, dphi_d = slot(phibar, kappa, omega_s, t, phi, r)
+            om, dom = r + dphi_d, dr - kappa * dr
+            ex, ey, ephi = formation_error(x, yl, phi, xi, yi, phii, phiref, rho_d, phi_d, a)
+            if unwrapped_ephi:
+                ephi = phiref - phii
+            psi = phi - phii
+            beta = phi_d + psi
+            l1, l2 = leader_feedforward(psi, beta, u, v, om, rho_d)
+            uc, vc, rc, dphiref = follower_law(lc, ex, ey, ephi, l1, l2, r, g1, g2, g3, a)
+            dex, dey, dephi = formation_error_rate(ex, ey, l1, l2, ui, vi, ri, dphiref, a)
+            dl1, dl2 = leader_feedforward_rate(psi, beta, u, v, om, du, dv, dom, r - ri, om - ri, rho_d)
+            duc, dvc, drc = follower_law_rate(lc, ex, ey, ephi, dex, dey, dephi, l1, l2, dl1, dl2, r, dr, g1, g2, g3, a)
+            uc, vc, rc, fu, fv, tr = command_force(ui, vi, ri, uc, vc, rc, duc, dvc, drc, g, c_nom, fmax, vmax)
+            dy[o : o + 6] = vehicle_rates(phii, ui, vi, ri, fu, fv, tr, fd, c_pl, cur)
+            dy[o + 6] = dphiref
+            aux[j + 1, 6:9] = ex, ey, ephi
+        return dy
+
+    return f, y0[0].copy()
+
+
+def flat_state(tr, k):
+    n = tr.n_followers
+    parts = [tr.poses[k, 0], tr.velocities[k, 0]]
+    parts += [np.r_[tr.poses[k, i], tr.velocities[k, i], tr.info["phi_ref"][k, i - 1]] for i in range(1, n + 1)]
+    return np.concatenate(parts)
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_python_copy_of_the_rhs_equals_the_compiled_one(law):
+    for name in ("F1", "disturbance", "uncertainty"):
+        sc = get_scenario(name)
+        tr = simulate(sc, law=law, duration=30.0, record_dt=1.0)
+        fc, _ = closed_loop_rhs(sc, law=law)
+        for k in (0, 3, 17, 22, 28):
+            y = flat_state(tr, k)
+            fp, _ = python_rhs(sc, law, tr.t[k] + 1e-9)
+            want = fc(tr.t[k], y)
+            np.testing.assert_allclose(fp(tr.t[k], y), want, rtol=0, atol=1e-9 * max(1.0, np.abs(want).max()))
+
+
+def disturbance_follower_peaks(law, nominal):
+    """Peak follower position error of the disturbance case over 19-30 s (from the converged state at 19 s,
+    DOP853 piecewise over the window)."""
+    sc = get_scenario("disturbance")
+    y = flat_state(simulate(sc, law=law, duration=19.0, record_dt=1.0), -1)
+    aux, peaks = np.empty((sc.n_followers + 1, N_AUX)), []
+    for ta, tb in ((19.0, 20.0), (20.0, 25.0), (25.0, 30.0)):
+        f, _ = python_rhs(sc, law, 0.5 * (ta + tb), nominal_leader_acceleration=nominal)
+        sol = solve_ivp(f, (ta, tb), y, method="DOP853", rtol=1e-9, atol=1e-9, t_eval=np.linspace(ta, tb, 101))
+        assert sol.status == 0
+        y = sol.y[:, -1]
+        for k in range(len(sol.t)):
+            f(sol.t[k], sol.y[:, k], aux)
+            peaks.append(np.hypot(aux[1:, 6], aux[1:, 7]))
+    return np.max(peaks, axis=0)
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_followers_need_the_leaders_actual_acceleration_in_eq_26(law):
+    """Eq. 26's feedforward rate with the leader's actual acceleration (closed_loop.env_rhs: dy[3:6]) vs the
+    path's nominal one: the followers' peak error under the 2.5 kN disturbance rises from 0.043 m to
+    0.059 / 0.056 m (three-input law) and from 0.024 m to 0.052 / 0.037 m (paper law), measured."""
+    actual = disturbance_follower_peaks(law, nominal=False)
+    nominal = disturbance_follower_peaks(law, nominal=True)
+    if law == "three-input":
+        np.testing.assert_allclose(actual, 0.0430, atol=5e-4)
+        assert np.all(nominal > 0.055)
+    else:
+        np.testing.assert_allclose(actual, 0.0242, atol=5e-4)
+        assert nominal.max() > 0.05 and np.all(nominal > 1.4 * actual)
+
+
+def test_paper_law_wraps_e_phi():
+    """The paper law's e_phi = phi_i^d - phi_i is wrapped (formation_error): read unwrapped, the F1 closed loop
+    is the same until the first |phi_i^d - phi_i| > pi (t = 3.3 ms, the followers spinning up) and then parts:
+    measured 1e-6 m apart at 3.5 ms, 1 mm at 6 ms, 0.11 m at 50 ms."""
+    sc = get_scenario("F1")
+    t = np.linspace(0.0, 0.05, 501)
+    sols = {}
+    for unwrapped in (False, True):
+        f, y0 = python_rhs(sc, "paper", 1.0, unwrapped_ephi=unwrapped)
+        sols[unwrapped] = solve_ivp(f, (0.0, 0.05), y0, method="DOP853", rtol=1e-10, atol=1e-10, t_eval=t)
+    n = sc.n_followers
+    fol = {k: sol.y[6:].reshape(n, 7, -1) for k, sol in sols.items()}
+    gap = np.abs(fol[False][:, :2] - fol[True][:, :2]).max(axis=(0, 1))
+    beyond_pi = (np.abs(fol[False][:, 6] - fol[False][:, 2]) > np.pi).any(axis=0)
+    t_wrap = t[np.argmax(beyond_pi)]
+    assert 0.003 <= t_wrap <= 0.004  # measured 3.3 ms
+    assert gap[t < t_wrap - 1e-4].max() < 1e-9  # identical before
+    assert 0.003 <= t[np.argmax(gap > 1e-6)] <= 0.004  # measured 3.5 ms
+    assert gap[-1] > 0.05  # measured 0.11 m at 50 ms
