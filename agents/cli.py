@@ -137,7 +137,7 @@ def run_scenario(
         "limits": limits,
         "rmap": rmap,
         "duration_s": duration,
-        "h_s": DEFAULT_H,
+        "integrator": traj.info.get("h"),  # the RK4 step (s), or "adaptive" (the paper law's default)
         "wall_time_s": wall,
         "figures": [os.path.basename(p) for p in figures],
         **metrics,
