@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from auvform_env.actions import check_actions
 from auvform_env.batch import FormationBatch
 from auvform_env.config import EnvConfig
 from auvform_env.observe import OBS_DIM, OBS_HIGH, OBS_LOW
@@ -20,6 +21,12 @@ from auvform_env.observe import OBS_DIM, OBS_HIGH, OBS_LOW
 
 class FormationVecEnv(VecEnv):
     def __init__(self, config: EnvConfig, num_scenarios: int = 8):
+        if not isinstance(config, EnvConfig):
+            raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
+        if isinstance(num_scenarios, (bool, np.bool_)) or not (
+            isinstance(num_scenarios, (int, np.integer)) and 1 <= num_scenarios <= 1_000_000
+        ):
+            raise ValueError(f"num_scenarios must be an int in [1, 1000000], got {num_scenarios!r}")
         self.batch = FormationBatch(config, num_scenarios)
         self.n = self.batch.n
         obs_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
@@ -40,11 +47,16 @@ class FormationVecEnv(VecEnv):
         return obs.reshape(-1, OBS_DIM)
 
     def step_async(self, actions):
-        self._actions = np.asarray(actions)
+        self._actions = check_actions(actions, (self.num_envs, 3))
 
     def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async(actions) first")
+        if not self.batch._started:
+            raise RuntimeError("step_wait() called before reset()")
         B, N = self.batch.num_envs, self.n
-        obs, rew, term, trunc, info = self.batch.step(self._actions.reshape(B, N, 3))
+        actions, self._actions = self._actions, None
+        obs, rew, term, trunc, info = self.batch.step(actions.reshape(B, N, 3))
         ended = term | trunc
         infos = [{} for _ in range(self.num_envs)]
         if ended.any():

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import get_num_threads, kernel
+from .actions import check_actions
 from .config import EnvConfig
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observe, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
@@ -177,15 +178,10 @@ class FormationBatch:
     def step(self, actions):
         if not self._started:
             raise RuntimeError("step() called before reset()")
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs, self.n, 3):
-            raise ValueError(f"actions must have shape {(self.num_envs, self.n, 3)}, got {a.shape}")
-        if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
-            raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
+        a = check_actions(actions, (self.num_envs, self.n, 3))  # a float64 copy: clipped in place below
         if np.any(self.done):
             raise RuntimeError("step() on an environment whose episode has ended: reset it first")
         B, N = self.num_envs, self.n
-        a = a.astype(float)  # a copy: clipped in place below
         u_in, clipped = np.empty((B, N, 3)), np.empty((B, N), dtype=bool)
         if not prepare_actions(a, self._scale, u_in, clipped):
             raise ValueError("actions must be finite (got NaN or inf)")

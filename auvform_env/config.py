@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .params import get_limits
+from . import validate as V
+from .params import LIMITS
 from .random_family import RandomSpec
 from .scenarios import SCENARIOS, Scenario
 
@@ -22,6 +22,15 @@ def resolve_scenario_option(spec):
 
         return load_scenario(spec)
     return spec
+
+
+def _known(options: dict, cls, what: str) -> dict:
+    """``options`` if every key is a field of ``cls``, else a ValueError naming the unknown key."""
+    allowed = [f.name for f in fields(cls)]
+    for key in options:
+        if key not in allowed:
+            raise ValueError(f"unknown {what} {key!r}; allowed: {allowed}")
+    return options
 
 
 @dataclass(frozen=True)
@@ -64,41 +73,35 @@ class EnvConfig:
     single: bool = False  # one follower's view: one slot per episode, the other followers absent
     leader_recovery: bool = True  # the leader's heading recovery (control.leader_recovery_law)
 
+    _label_prefix = ""  # options are named as passed: "control_dt must be ...", not "EnvConfig.control_dt"
+
     def __post_init__(self):
-        object.__setattr__(self, "scenario", resolve_scenario_option(self.scenario))
+        try:
+            object.__setattr__(self, "scenario", resolve_scenario_option(self.scenario))
+        except OSError as exc:
+            raise ValueError(f"scenario: cannot read the scenario file {self.scenario!r}: {exc}") from None
         if isinstance(self.scenario, str) and self.scenario != "random" and self.scenario not in SCENARIOS:
             raise ValueError(f"scenario must be 'random', a .toml scenario file or one of {sorted(SCENARIOS)}, "
                              f"got {self.scenario!r}")
         if not isinstance(self.scenario, (str, Scenario)):
             raise ValueError(f"scenario must be a name or a Scenario, got {type(self.scenario).__name__}")
-        if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
-        if not (isinstance(self.control_dt, (int, float)) and math.isfinite(self.control_dt) and self.control_dt > 0):
-            raise ValueError(f"control_dt must be > 0 (s), got {self.control_dt!r}")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise ValueError(f"substeps must be an int >= 1, got {self.substeps!r}")
-        if self.limits is not None:
-            get_limits(self.limits)
+        V.choice(self, "action_mode", ACTION_MODES, what=list(ACTION_MODES))
+        V.number(self, "control_dt", lo=1e-4, hi=1.0, unit="s")
+        V.number(self, "substeps", lo=1, hi=1000, integer=True)
+        V.choice(self, "limits", LIMITS, allow_none=True)
         from .control import RMAPS
 
-        if self.rmap not in RMAPS:
-            raise ValueError(f"rmap must be one of {sorted(RMAPS)}, got {self.rmap!r}")
-        for name in ("c_phi", "c_u", "lost_bound", "safety_radius"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        if self.action_scale is not None:
-            sc = tuple(float(x) for x in self.action_scale)
-            if len(sc) != 3 or not all(math.isfinite(x) and x > 0 for x in sc):
-                raise ValueError(f"action_scale must be three numbers > 0, got {self.action_scale!r}")
-        if self.duration is not None and not (
-            isinstance(self.duration, (int, float)) and math.isfinite(self.duration) and self.duration > 0
-        ):
-            raise ValueError(f"duration must be > 0 (s), got {self.duration!r}")
-        if not isinstance(self.leader_recovery, bool):
-            raise ValueError(f"leader_recovery must be True or False, got {self.leader_recovery!r}")
-        if not isinstance(self.single, bool):
-            raise ValueError(f"single must be True or False, got {self.single!r}")
+        V.choice(self, "rmap", RMAPS)
+        V.number(self, "c_phi", lo=0.0, hi=1e6)
+        V.number(self, "c_u", lo=0.0, hi=1e6)
+        V.number(self, "lost_bound", lo=0.0, hi=1e6, unit="m")
+        V.number(self, "safety_radius", lo=0.0, hi=1e3, unit="m")
+        V.vector(self, "action_scale", 3, lo=0.0, lo_open=True, hi=1e6, allow_none=True)
+        V.number(self, "duration", lo=0.0, lo_open=True, hi=1e6, unit="s", allow_none=True)
+        V.flag(self, "leader_recovery")
+        V.flag(self, "single")
+        if isinstance(self.random, dict):
+            object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):
             raise ValueError(f"random must be a RandomSpec or a dict of its fields, got {type(self.random).__name__}")
 
@@ -108,12 +111,6 @@ class EnvConfig:
         for key in options:
             if key not in allowed:
                 raise ValueError(f"unknown option {key!r}; allowed options: {allowed}")
-        if isinstance(options.get("random"), dict):
-            rallowed = [f.name for f in fields(RandomSpec)]
-            for key in options["random"]:
-                if key not in rallowed:
-                    raise ValueError(f"unknown random option {key!r}; allowed: {rallowed}")
-            options["random"] = RandomSpec(**options["random"])
         return cls(**options)
 
     @property
@@ -128,7 +125,7 @@ class EnvConfig:
     def scale(self) -> np.ndarray:
         if self.action_scale is not None:
             return np.asarray(self.action_scale, dtype=float)
-        lim = get_limits("realistic")
+        lim = LIMITS["realistic"]
         return np.asarray(lim.speed_max if self.action_mode == "velocity" else lim.force_max, dtype=float)
 
 

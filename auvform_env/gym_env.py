@@ -16,6 +16,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from . import validate as V
+from .actions import check_actions
 from .batch import FormationBatch
 from .config import EnvConfig
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
@@ -59,7 +61,9 @@ class AUVFormationEnv(RenderMixin, gym.Env):
         return self.batch.obs[0, 0].copy(), {"scenario": self.batch.scenarios[0].name}
 
     def step(self, action):
-        obs, rew, term, trunc, info = self.batch.step(np.asarray(action)[None, None])
+        if not self.batch._started:
+            raise RuntimeError("step() called before reset()")
+        obs, rew, term, trunc, info = self.batch.step(check_actions(action, (3,), "action")[None, None])
         out = {k: info[k][0, 0].item() for k in _INFO_KEYS}
         out.update({k: info[k][0].item() for k in _ENV_INFO_KEYS})
         return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
@@ -71,10 +75,13 @@ class AUVFormationVectorEnv(VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, render_mode=None, max_episode_steps=None, **options):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        max_episode_steps = V.check_number("max_episode_steps", max_episode_steps, lo=1, integer=True, allow_none=True)
         self.config = _config(options)
         self.batch = FormationBatch(self.config, num_envs)
         self.batch.step_limit = max_episode_steps
-        self.num_envs = num_envs
+        self.num_envs = self.batch.num_envs
         self.render_mode = render_mode
         self.single_observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
@@ -91,10 +98,9 @@ class AUVFormationVectorEnv(VectorEnv):
         return obs[:, 0].copy(), {}
 
     def step(self, actions):
-        actions = np.asarray(actions)
-        if actions.shape != (self.num_envs, 3):
-            raise ValueError(f"actions must have shape {(self.num_envs, 3)}, got {actions.shape}")
-        act = actions.reshape(self.num_envs, 1, 3).copy()
+        if not self.batch._started:
+            raise RuntimeError("step() called before reset()")
+        act = check_actions(actions, (self.num_envs, 3)).reshape(self.num_envs, 1, 3)
         reset_now = self._autoreset.copy()
         if reset_now.any():
             act[reset_now] = 0.0
@@ -115,6 +121,8 @@ class AUVFormationVectorEnv(VectorEnv):
     def render(self):
         from .rendering_env import FrameRenderer
 
+        if not self.batch._started:
+            raise RuntimeError("render() called before reset(): there is nothing to draw yet")
         if not hasattr(self, "_renderer"):
             self._renderer = FrameRenderer()
         return (self._renderer.draw(self.batch.snapshot(0)),)

@@ -18,6 +18,7 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from .actions import check_actions
 from .batch import FormationBatch
 from .config import EnvConfig
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
@@ -55,13 +56,16 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
     def step(self, actions):
         if not self.agents:
             raise RuntimeError("step() called with no live agents: call reset() first (the episode has ended)")
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict of agent name -> action of shape (3,), "
+                             f"got {type(actions).__name__}")
         missing = set(self.agents) - set(actions)
         if missing:
             raise ValueError(f"actions missing for agents {sorted(missing)}")
         unknown = set(actions) - set(self.agents)
         if unknown:
             raise ValueError(f"actions given for unknown agents {sorted(unknown)}; live agents: {self.agents}")
-        act = np.stack([np.asarray(actions[a]) for a in self.possible_agents])[None]
+        act = np.stack([check_actions(actions[a], (3,), f"action of {a}") for a in self.possible_agents])[None]
         obs, rew, term, trunc, info = self.batch.step(act)
         agents = self.agents
         infos = {}

@@ -8,28 +8,13 @@ row "2 + Table I". The derived diagonals are computed, never typed in.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from . import validate as V
 
-def _check_positive(obj, names):
-    for name in names:
-        value = getattr(obj, name)
-        if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value)):
-            raise ValueError(f"{type(obj).__name__}.{name} must be a finite number, got {value!r}")
-        if value <= 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be > 0, got {value!r}")
-
-
-def _check_triple(obj, name, positive=True):
-    value = tuple(float(x) for x in getattr(obj, name))
-    if len(value) != 3 or not all(math.isfinite(x) for x in value):
-        raise ValueError(f"{type(obj).__name__}.{name} must be three finite numbers, got {value!r}")
-    if positive and min(value) <= 0:
-        raise ValueError(f"{type(obj).__name__}.{name} must be three numbers > 0, got {value!r}")
-    object.__setattr__(obj, name, value)
+BIG = 1e6  # bound of every physical coefficient and gain (Table I/II values are 10..300)
 
 
 @dataclass(frozen=True)
@@ -49,11 +34,10 @@ class VehicleParams:
     N_rdot: float = -30.0  # yaw added inertia (kg m^2), Fossen sign
 
     def __post_init__(self):
-        _check_positive(self, ("m", "I_z", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr"))
+        for name in ("m", "I_z", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr"):
+            V.number(self, name, lo=0.0, lo_open=True, hi=BIG)
         for name in ("X_udot", "Y_vdot", "N_rdot"):
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ValueError(f"VehicleParams.{name} must be finite, got {value!r}")
+            V.number(self, name, mag=BIG)
         for name, total in (("m11", self.m11), ("m22", self.m22), ("m33", self.m33)):
             if total <= 0:
                 raise ValueError(f"VehicleParams.{name} (rigid body minus added mass) must be > 0, got {total}")
@@ -126,8 +110,8 @@ class Gains:
 
     def __post_init__(self):
         for name in ("k", "K", "gamma"):
-            _check_triple(self, name)
-        _check_positive(self, ("a",))
+            V.vector(self, name, 3, lo=0.0, lo_open=True, hi=BIG)
+        V.number(self, "a", lo=0.0, lo_open=True, hi=100.0, unit="m")
 
 
 @dataclass(frozen=True)
@@ -143,9 +127,9 @@ class Limits:
     speed_max: tuple | None = None
 
     def __post_init__(self):
+        V.text(self, "name")
         for name in ("force_max", "speed_max"):
-            if getattr(self, name) is not None:
-                _check_triple(self, name)
+            V.vector(self, name, 3, lo=0.0, lo_open=True, hi=1e9, allow_none=True)
 
     def force_array(self) -> np.ndarray:
         return np.full(3, np.inf) if self.force_max is None else np.asarray(self.force_max)
@@ -166,7 +150,7 @@ LIMITS = {
 
 
 def get_limits(name: str) -> Limits:
-    if name not in LIMITS:
+    if not isinstance(name, str) or name not in LIMITS:
         raise ValueError(f"limits must be one of {sorted(LIMITS)}, got {name!r}")
     return LIMITS[name]
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import validate as V
 from ._jit import kernel
 from .params import Gains, VehicleParams
 from .references import PAPER_PATHS, PATHS
@@ -38,13 +39,25 @@ class RandomSpec:
     duration: float = 30.0  # s
 
     def __post_init__(self):
-        if not (isinstance(self.n_followers, int) and 1 <= self.n_followers <= 64):
-            raise ValueError(f"RandomSpec.n_followers must be an int in [1, 64], got {self.n_followers!r}")
-        for p in self.paths:
-            if p not in PATHS:
+        V.number(self, "n_followers", lo=1, hi=64, integer=True)
+        V.value_range(self, "rho_range", lo=0.0, lo_open=True, hi=1e3, unit="m")
+        V.number(self, "min_slot_gap", lo=0.0, hi=100.0, unit="m")
+        V.value_range(self, "offset_range", lo=0.0, hi=1e3, unit="m")
+        V.value_range(self, "leader_offset_range", lo=0.0, hi=1e3, unit="m")
+        paths = self.paths
+        if not isinstance(paths, (tuple, list)) or not paths:
+            V.fail("RandomSpec.paths", f"a non-empty tuple of names in {sorted(PATHS)}", paths)
+        for p in paths:
+            if not isinstance(p, str) or p not in PATHS:
                 raise ValueError(f"RandomSpec.paths entries must be in {sorted(PATHS)}, got {p!r}")
-        if not (0 < self.rho_range[0] <= self.rho_range[1]):
-            raise ValueError(f"RandomSpec.rho_range must satisfy 0 < lo <= hi, got {self.rho_range!r}")
+        if type(paths) is not tuple:
+            object.__setattr__(self, "paths", tuple(paths))
+        for name in ("time_varying_prob", "disturbance_prob", "mass_change_prob"):
+            V.number(self, name, lo=0.0, hi=1.0)
+        V.number(self, "disturbance_max", lo=0.0, hi=1e7, unit="N")
+        V.number(self, "current_max", lo=0.0, hi=10.0, unit="m/s")
+        V.value_range(self, "mass_factor_range", lo=0.0, lo_open=True, hi=1e3)
+        V.number(self, "duration", lo=0.0, lo_open=True, hi=1e6, unit="s")
 
 
 

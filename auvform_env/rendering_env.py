@@ -19,6 +19,8 @@ class RenderMixin:
 
             gymnasium.logger.warn("render() called without a render_mode")
             return None
+        if not self.batch._started:
+            raise RuntimeError("render() called before reset(): there is nothing to draw yet")
         if self._renderer is None:
             self._renderer = FrameRenderer(human=self.render_mode == "human")
         frame = self._renderer.draw(self.batch.snapshot(0))

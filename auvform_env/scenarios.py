@@ -12,11 +12,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from . import validate as V
 from .params import LIMITS, Gains, VehicleParams
 from .references import Path, RadialPath, circle, four_corner, sine, three_corner
 
 PI = math.pi
 COEFF_NAMES = ("m11", "m22", "m33", "X_u", "Y_v", "N_r", "X_uu", "Y_vv", "N_rr")
+T_MAX = 1e6  # s: the longest duration and the latest window edge
+POS_MAX = 1e6  # m (and m/s, rad, rad/s): bound of every start state component
 
 
 @dataclass(frozen=True)
@@ -33,15 +36,16 @@ class Slot:
     omega_s: float = 0.0
 
     def __post_init__(self):
-        for f in ("rho_d", "phibar", "kappa", "omega_s"):
-            if not math.isfinite(getattr(self, f)):
-                raise ValueError(f"Slot.{f} must be finite, got {getattr(self, f)!r}")
-        if self.rho_d <= 0:
-            raise ValueError(f"Slot.rho_d must be > 0 (m), got {self.rho_d!r}")
+        V.number(self, "rho_d", lo=0.0, lo_open=True, hi=1e4, unit="m")
+        V.number(self, "phibar", mag=1e6, unit="rad")
+        V.number(self, "kappa", mag=1e3)
+        V.number(self, "omega_s", mag=1e3, unit="rad/s")
 
 
 def _check_window(obj, cls):
-    if not (math.isfinite(obj.t0) and math.isfinite(obj.t1) and obj.t1 > obj.t0 >= 0):
+    V.number(obj, "t0", lo=0.0, hi=T_MAX, unit="s")
+    V.number(obj, "t1", lo=0.0, hi=T_MAX, unit="s")
+    if not obj.t1 > obj.t0:
         raise ValueError(f"{cls}.t0, {cls}.t1 must be finite with 0 <= t0 < t1 (s), got t0={obj.t0!r}, t1={obj.t1!r}")
 
 
@@ -55,10 +59,7 @@ class Disturbance:
 
     def __post_init__(self):
         _check_window(self, "Disturbance")
-        f = tuple(float(x) for x in self.force)
-        if len(f) != 3 or not all(math.isfinite(x) for x in f):
-            raise ValueError(f"Disturbance.force must be three finite numbers (N, N, N m), got {self.force!r}")
-        object.__setattr__(self, "force", f)
+        V.vector(self, "force", 3, lo=-1e7, hi=1e7, meaning="N, N, N m")
 
     def row(self):
         return [self.t0, self.t1, *self.force]
@@ -78,11 +79,21 @@ class ParamChange:
 
     def __post_init__(self):
         _check_window(self, "ParamChange")
-        for name, fac in self.factors:
-            if name not in COEFF_NAMES:
-                raise ValueError(f"ParamChange factor name must be one of {COEFF_NAMES}, got {name!r}")
-            if not (math.isfinite(fac) and fac > 0):
-                raise ValueError(f"ParamChange factor for {name} must be > 0, got {fac!r}")
+        factors = self.factors
+        if isinstance(factors, dict):
+            factors = tuple(factors.items())
+        if not isinstance(factors, (tuple, list)) or not all(
+            isinstance(p, (tuple, list)) and len(p) == 2 for p in factors
+        ):
+            V.fail("ParamChange.factors", f"(name, factor) pairs, names in {COEFF_NAMES}", self.factors)
+        out = []
+        for name, fac in factors:
+            if not isinstance(name, str) or name not in COEFF_NAMES:
+                raise ValueError(f"ParamChange factor name must be one of {COEFF_NAMES}, got {name!r} "
+                                 "(ParamChange.factors)")  # fmt: skip
+            out.append((name, V.check_number(f"ParamChange factor for {name}", fac, lo=0.0, lo_open=True, hi=1e3)))
+        if type(self.factors) is not tuple or any(type(f) is not float for _, f in self.factors):
+            object.__setattr__(self, "factors", tuple(out))
 
     def row(self):
         f = dict(self.factors)
@@ -107,27 +118,34 @@ class Scenario:
     figure: str = ""  # the paper figure it reproduces
 
     def __post_init__(self):
-        if not self.slots:
-            raise ValueError("Scenario.slots must hold at least one Slot")
-        if len(self.followers0) != len(self.slots):
-            raise ValueError(
-                f"Scenario.followers0 must hold one state per slot ({len(self.slots)}), got {len(self.followers0)}"
-            )
-        for fname, states in (("leader0", [self.leader0]), ("followers0", self.followers0)):
-            try:
-                arr = np.asarray(states, dtype=float)
-            except (TypeError, ValueError):
-                arr = None
-            if arr is None or arr.shape != (len(states), 6) or not np.isfinite(arr).all():
-                bad = next((s for s in states if np.shape(s) != (6,) or not np.all(np.isfinite(np.asarray(s, float)))),
-                           states)  # fmt: skip
-                raise ValueError(f"Scenario.{fname} entries must be 6 finite numbers (x, y, phi, u, v, r), got {bad!r}")
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"Scenario.duration must be > 0 (s), got {self.duration!r}")
-        if self.limits not in LIMITS:
-            raise ValueError(f"Scenario.limits must be one of {sorted(LIMITS)}, got {self.limits!r}")
-        if len(self.current) != 2 or not all(math.isfinite(c) for c in self.current):
-            raise ValueError(f"Scenario.current must be two finite numbers (m/s), got {self.current!r}")
+        for name in ("name", "description", "figure"):
+            V.text(self, name)
+        V.instance(self, "path", Path, "a Path (auvform_env.references)")
+        if isinstance(self.slots, (tuple, list)) and not self.slots:
+            raise ValueError("Scenario.slots must hold at least one Slot, got ()")
+        V.records(self, "slots", Slot, min_len=1)
+        seq = isinstance(self.followers0, (tuple, list)) or (
+            isinstance(self.followers0, np.ndarray) and self.followers0.ndim >= 1
+        )
+        if not seq or len(self.followers0) != len(self.slots):
+            n = len(self.followers0) if seq else self.followers0
+            raise ValueError(f"Scenario.followers0 must hold one state per slot ({len(self.slots)}), got {n!r}")
+        state = dict(lo=-POS_MAX, hi=POS_MAX, meaning="x, y, phi, u, v, r")
+        lead = V.check_vector("Scenario.leader0 entries", self.leader0, 6, **state)
+        fol = tuple(V.check_vector("Scenario.followers0 entries", f, 6, **state) for f in self.followers0)
+        if type(self.leader0) is not tuple or self.leader0 != lead:
+            object.__setattr__(self, "leader0", lead)
+        if type(self.followers0) is not tuple or any(type(f) is not tuple for f in self.followers0) or (
+            self.followers0 != fol
+        ):
+            object.__setattr__(self, "followers0", fol)
+        V.number(self, "duration", lo=0.0, lo_open=True, hi=T_MAX, unit="s")
+        V.records(self, "disturbances", Disturbance)
+        V.records(self, "param_changes", ParamChange)
+        V.vector(self, "current", 2, lo=-10.0, hi=10.0, meaning="m/s")
+        V.choice(self, "limits", LIMITS)
+        V.instance(self, "vehicle", VehicleParams)
+        V.instance(self, "gains", Gains)
 
     @property
     def n_followers(self) -> int:

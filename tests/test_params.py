@@ -91,7 +91,7 @@ def test_non_positive_vehicle_parameters_rejected(field, value):
 
 @pytest.mark.parametrize("value", [math.nan, math.inf])
 def test_non_finite_vehicle_parameters_rejected(value):
-    with pytest.raises(ValueError, match=r"VehicleParams\.m must be a finite number"):
+    with pytest.raises(ValueError, match=r"VehicleParams\.m must be (finite|> 0), got"):
         VehicleParams(m=value)
     with pytest.raises(ValueError, match=r"VehicleParams\.Y_vdot must be finite"):
         VehicleParams(Y_vdot=value)
@@ -112,7 +112,7 @@ def test_non_positive_total_inertia_rejected():
 
 @pytest.mark.parametrize("field", ["k", "K", "gamma"])
 def test_non_positive_gains_rejected(field):
-    with pytest.raises(ValueError, match=rf"Gains\.{field} must be three numbers > 0"):
+    with pytest.raises(ValueError, match=rf"Gains\.{field} must be three finite numbers in \(0, 1e\+06\]"):
         Gains(**{field: (0.0, 1.0, 1.0)})
     with pytest.raises(ValueError, match=rf"Gains\.{field} must be three finite numbers"):
         Gains(**{field: (1.0, 1.0)})
@@ -144,7 +144,7 @@ def test_unknown_limits_name_lists_allowed_values():
 
 
 def test_bad_limits_rejected():
-    with pytest.raises(ValueError, match=r"Limits\.force_max must be three numbers > 0"):
+    with pytest.raises(ValueError, match=r"Limits\.force_max must be three finite numbers in \(0, 1e\+09\]"):
         Limits("x", force_max=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match=r"Limits\.speed_max must be three finite numbers"):
         Limits("x", speed_max=(1.0, 1.0))
