@@ -133,11 +133,9 @@ class Scenario:
         state = dict(lo=-POS_MAX, hi=POS_MAX, meaning="x, y, phi, u, v, r")
         lead = V.check_vector("Scenario.leader0 entries", self.leader0, 6, **state)
         fol = tuple(V.check_vector("Scenario.followers0 entries", f, 6, **state) for f in self.followers0)
-        if type(self.leader0) is not tuple or self.leader0 != lead:
+        if lead is not self.leader0:
             object.__setattr__(self, "leader0", lead)
-        if type(self.followers0) is not tuple or any(type(f) is not tuple for f in self.followers0) or (
-            self.followers0 != fol
-        ):
+        if type(self.followers0) is not tuple or any(a is not b for a, b in zip(fol, self.followers0)):
             object.__setattr__(self, "followers0", fol)
         V.number(self, "duration", lo=0.0, lo_open=True, hi=T_MAX, unit="s")
         V.records(self, "disturbances", Disturbance)

@@ -101,25 +101,33 @@ def number(obj, name, lo=None, hi=None, lo_open=False, hi_open=False, integer=Fa
 
 def check_vector(where, v, n, lo=None, hi=None, lo_open=False, meaning="", allow_none=False):
     """A tuple of ``n`` finite floats within [lo, hi] (``lo_open``: > lo) from the sequence ``v``."""
+    if type(v) is tuple and len(v) == n:  # the fast path: a tuple of floats within bounds (NaN fails it)
+        lo_ = -math.inf if lo is None else lo
+        hi_ = math.inf if hi is None else hi
+        if (lo_open or lo is None) and all(isinstance(x, float) and lo_ < x <= hi_ and x < math.inf for x in v):
+            return v  # floats (numpy's float64 too) are kept as given
+        if not (lo_open or lo is None) and all(isinstance(x, float) and lo_ <= x <= hi_ and x < math.inf for x in v):
+            return v
     if v is None and allow_none:
         return None
-    words = f"{_NWORDS.get(n, n)} finite numbers"
-    if meaning:
-        words += f" ({meaning})"
-    words += _range_words(lo, hi, lo_open, False) + (" or None" if allow_none else "")
+
+    def bad():
+        words = f"{_NWORDS.get(n, n)} finite numbers"
+        if meaning:
+            words += f" ({meaning})"
+        fail(where, words + _range_words(lo, hi, lo_open, False) + (" or None" if allow_none else ""), v)
+
     if not isinstance(v, _SEQ) or (isinstance(v, np.ndarray) and v.ndim != 1) or len(v) != n:
-        fail(where, words, v)
+        bad()
     out = []
     for x in v:
-        if not is_number(x):
-            fail(where, words, v)
-        if isinstance(x, int) and not (-(2**1000) < x < 2**1000):
-            fail(where, words, v)
+        if not is_number(x) or (isinstance(x, int) and not (-(2**1000) < x < 2**1000)):
+            bad()
         x = float(x)
         if not math.isfinite(x) or (lo is not None and not (x > lo if lo_open else x >= lo)) or (
             hi is not None and x > hi
         ):
-            fail(where, words, v)
+            bad()
         out.append(x)
     return tuple(out)
 
@@ -128,7 +136,7 @@ def vector(obj, name, n, **kw):
     """Check the vector field ``name`` of ``obj`` (see :func:`check_vector`); stores it as a tuple of floats."""
     v = getattr(obj, name)
     out = check_vector(label(obj, name), v, n, **kw)
-    if out is not None and (type(v) is not tuple or any(type(x) is not float for x in v)):
+    if out is not v and out is not None:
         object.__setattr__(obj, name, out)
     return out
 
@@ -145,7 +153,7 @@ def value_range(obj, name, lo=0.0, hi=None, lo_open=False, unit=""):
         out = None
     if out is None or out[0] > out[1]:
         fail(where, words + u, v)
-    if type(v) is not tuple or any(type(x) is not float for x in v):
+    if out is not v:
         object.__setattr__(obj, name, out)
     return out
 
@@ -184,17 +192,14 @@ def instance(obj, name, cls, what=None):
     return v
 
 
-def records(obj, name, cls, min_len=0, max_len=None):
+def records(obj, name, cls, min_len=0):
     """A tuple of ``cls`` records (a list is stored as a tuple)."""
     v = getattr(obj, name)
-    where = label(obj, name)
-    what = f"a tuple of {cls.__name__} records"
-    if min_len:
-        what = f"a tuple of at least {min_len} {cls.__name__} record" + ("s" if min_len > 1 else "")
-    if not isinstance(v, (list, tuple)) or not all(isinstance(x, cls) for x in v):
-        fail(where, what, v)
-    if len(v) < min_len or (max_len is not None and len(v) > max_len):
-        fail(where, what + (f" and at most {max_len}" if max_len else ""), v)
+    if type(v) is tuple and len(v) >= min_len and all(type(x) is cls for x in v):
+        return v  # the fast path
+    if not isinstance(v, (list, tuple)) or len(v) < min_len or not all(isinstance(x, cls) for x in v):
+        many = f"at least {min_len} " if min_len else ""
+        fail(label(obj, name), f"a tuple of {many}{cls.__name__} records", v)
     if type(v) is not tuple:
         object.__setattr__(obj, name, tuple(v))
     return v
