@@ -10,9 +10,13 @@ states the violated condition, e.g. ``Slot.rho_d must be > 0 (m), got -1.0``. Ru
 - huge Python ints are compared exactly (no OverflowError from float conversion);
 - a vector is a list, tuple or 1-d array of numbers of the stated length (never a string).
 
-The checks are plain Python (about 0.3 us a number): a random-family reset builds a Scenario and
-N Slots through them, and a validation library measured 3-10x slower per record (see
-``tests/test_properties.py``'s module docstring for the numbers).
+Why a module and not pydantic/attrs (measured, Python 3.11): constructing one Slot costs 1.1 us as a
+bare dataclass, 1.2 us with these checks, 1.6 us as a strict pydantic 2.14 dataclass, 2.0-3.6 us with
+attrs validators; speed does not decide it. Pydantic's messages are multi-line, name a positional
+field by its index ("0", not "rho_d"), and its lax mode takes True and "2.0" for floats; it would be
+a new compiled core dependency (pydantic-core, ~10 MB installed) wrapped anyway to keep the one-line
+``FIELD must be ..., got VALUE`` form that scenario files map to their lines. A random-family reset
+(Scenario + N Slots) costs 60-70 us for N = 3 with these checks against 55 us without.
 """
 
 from __future__ import annotations
