@@ -249,13 +249,14 @@ def cmd_simulate(args, parser):
         )
     if args.name is None and args.scenario_file is None:
         _fail(parser, "give a scenario NAME (see `auvform scenarios`) or --scenario-file FILE.toml")
-    if args.duration is not None and not args.duration > 0:
-        _fail(parser, f"--duration must be > 0 (s), got {args.duration!r}")
+    if args.duration is not None and not (0 < args.duration <= 1e6):  # NaN fails too
+        _fail(parser, f"--duration must be a finite number in (0, 1e6] (s), got {args.duration!r}")
     if args.scenario_file is not None:
         scenario = _load_scenario_file(parser, args.scenario_file)
     else:
         scenario = _check_scenario(parser, args.name, " (or --scenario-file FILE.toml)")
     out = args.out or os.path.join("out", re.sub(r"[^\w.-]", "_", scenario.name).lstrip(".") or "scenario")
+    _check_out_dir(parser, out)
     t0 = time.perf_counter()
     m = run_scenario(
         scenario,
@@ -277,6 +278,8 @@ def cmd_table(args, parser):
     def progress(msg):
         print(msg, file=sys.stderr, flush=True)
 
+    if args.out:
+        _check_out_file(parser, args.out)
     text = acceptance_table(args.limits, args.law, args.rmap, progress=progress, leader_recovery=args.leader_recovery)
     print(text)
     if args.out:
@@ -307,6 +310,7 @@ def cmd_demo(args, parser):
     """Analytic F1 figures, then the baseline-vs-learned comparison with the shipped policies."""
     import time
 
+    _check_out_dir(parser, args.out)
     for name, law, limits in demo_runs():
         out = os.path.join(args.out, f"{name}-{law}-{limits}")
         m = run_scenario(name, out, law=law, limits=limits)
@@ -342,10 +346,27 @@ FORWARDED = {
 }
 
 
+def _check_out_dir(parser, path: str):
+    """An output directory that is not an existing file and can be created: checked before any work."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        _fail(parser, f"--out {path!r} is an existing file, not a directory")
+    probe = path
+    while probe and not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.access(probe or ".", os.W_OK):
+        _fail(parser, f"--out {path!r}: {probe or '.'} is not writable")
+
+
+def _check_out_file(parser, path: str):
+    if os.path.isdir(path):
+        _fail(parser, f"--out {path!r} is a directory, not a file")
+    _check_out_dir(parser, os.path.dirname(path) or ".")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="auvform", description="Leader-follower AUV formation control (Khalaji & Zahedifar)"
-    )
+    from .usage import ArgumentParser  # errors raise UserError: one line on stderr, exit status 2 (main)
+
+    p = ArgumentParser(prog="auvform", description="Leader-follower AUV formation control (Khalaji & Zahedifar)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("scenarios", help="list the registered scenarios")
@@ -390,9 +411,13 @@ def main(argv=None) -> int:
 
         module = importlib.import_module(FORWARDED[argv[0]][0])
         return module.main(argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    return args.func(args, args.subparser)  # the sub-parser, so errors print its usage
+    from .usage import run_cli
+
+    def body(argv):
+        args = build_parser().parse_args([a for a in argv if a != "--debug"])
+        return args.func(args, args.subparser)
+
+    return run_cli("auvform", argv, body)
 
 
 if __name__ == "__main__":

@@ -97,10 +97,9 @@ def test_table_markdown(tmp_path, capsys, monkeypatch):
 
 
 def test_table_rejects_bad_choice(capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["table", "--limits", "none,huge"])
-    assert exc.value.code == 2
-    assert "realistic" in capsys.readouterr().err
+    assert cli.main(["table", "--limits", "none,huge"]) == 2
+    err = capsys.readouterr().err
+    assert "realistic" in err and len(err.strip().splitlines()) == 1
 
 
 # ----------------------------------------------------------------------------- scenario files
