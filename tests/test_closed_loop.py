@@ -97,8 +97,8 @@ def segment_scenario(sc, ta, tb):
     """sc with the windows active on (ta, tb) made permanent and the others dropped."""
     tm = 0.5 * (ta + tb)
     return sc.with_options(
-        disturbances=tuple(Disturbance(0.0, 1e9, w.force) for w in sc.disturbances if w.t0 <= tm < w.t1),
-        param_changes=tuple(ParamChange(0.0, 1e9, w.factors) for w in sc.param_changes if w.t0 <= tm < w.t1),
+        disturbances=tuple(Disturbance(0.0, 1e6, w.force) for w in sc.disturbances if w.t0 <= tm < w.t1),
+        param_changes=tuple(ParamChange(0.0, 1e6, w.factors) for w in sc.param_changes if w.t0 <= tm < w.t1),
     )
 
 
