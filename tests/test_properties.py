@@ -400,3 +400,48 @@ def test_order_errors_are_runtime_errors():
     venv.reset()
     with pytest.raises(RuntimeError, match="step_async"):
         venv.step_wait()
+
+
+# ----------------------------------------------------------------------------- no silent acceptance
+def _in(lo, hi, lo_open=False, integer=False):
+    """The documented valid set of a scalar field: a number (never a bool) within the bounds."""
+
+    def ok(v):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+            return False
+        if integer and not isinstance(v, (int, np.integer)):
+            return False
+        if not integer and isinstance(v, (float, np.floating)) and not math.isfinite(v):
+            return False
+        return (v > lo if lo_open else v >= lo) and v <= hi
+
+    return ok
+
+
+# (record, field) -> the valid set stated in its docstring / error message
+SCALAR_ORACLE = {
+    (EnvConfig, "control_dt"): _in(1e-4, 1.0), (EnvConfig, "substeps"): _in(1, 1000, integer=True),
+    (EnvConfig, "c_phi"): _in(0.0, 1e6), (EnvConfig, "c_u"): _in(0.0, 1e6), (EnvConfig, "lost_bound"): _in(0.0, 1e6),
+    (EnvConfig, "safety_radius"): _in(0.0, 1e3), (EnvConfig, "duration"): _in(0.0, 1e6, lo_open=True),
+    (RandomSpec, "n_followers"): _in(1, 64, integer=True), (RandomSpec, "min_slot_gap"): _in(0.0, 100.0),
+    (RandomSpec, "time_varying_prob"): _in(0.0, 1.0), (RandomSpec, "disturbance_prob"): _in(0.0, 1.0),
+    (RandomSpec, "mass_change_prob"): _in(0.0, 1.0), (RandomSpec, "disturbance_max"): _in(0.0, 1e7),
+    (RandomSpec, "current_max"): _in(0.0, 10.0), (RandomSpec, "duration"): _in(0.0, 1e6, lo_open=True),
+    (Slot, "rho_d"): _in(0.0, 1e4, lo_open=True), (Gains, "a"): _in(0.0, 1e6, lo_open=True),
+}  # fmt: skip
+
+
+@settings(max_examples=600, **SETTINGS)
+@given(st.sampled_from(sorted(SCALAR_ORACLE, key=lambda k: (k[0].__name__, k[1]))), numbers)
+def test_scalar_fields_accept_exactly_their_valid_set(key, value):
+    """Construction succeeds if and only if the value is in the field's documented valid set: no invalid value
+    is silently accepted, no valid one refused."""
+    cls, name = key
+    base = {Slot: dict(rho_d=2.0, phibar=0.0), Gains: {}, EnvConfig: {}, RandomSpec: {}}[cls]
+    try:
+        cls(**{**base, name: value})
+        accepted = True
+    except (ValueError, TypeError) as exc:
+        assert name in str(exc), (key, value, exc)
+        accepted = False
+    assert accepted == SCALAR_ORACLE[key](value), (key, value)
