@@ -427,7 +427,7 @@ SCALAR_ORACLE = {
     (RandomSpec, "time_varying_prob"): _in(0.0, 1.0), (RandomSpec, "disturbance_prob"): _in(0.0, 1.0),
     (RandomSpec, "mass_change_prob"): _in(0.0, 1.0), (RandomSpec, "disturbance_max"): _in(0.0, 1e7),
     (RandomSpec, "current_max"): _in(0.0, 10.0), (RandomSpec, "duration"): _in(0.0, 1e6, lo_open=True),
-    (Slot, "rho_d"): _in(0.0, 1e4, lo_open=True), (Gains, "a"): _in(0.0, 1e6, lo_open=True),
+    (Slot, "rho_d"): _in(0.0, 1e4, lo_open=True), (Gains, "a"): _in(0.0, 100.0, lo_open=True),
 }  # fmt: skip
 
 
