@@ -163,6 +163,26 @@ def _save(fig, d, name):
     return path
 
 
+def overview_table(rows) -> list:
+    """Markdown lines: scenario x controller, each cell the mean steady RMS (m) over the episodes that ran to
+    the end, ``[ended / run]`` and the early ends (c: collisions, l: formation lost, n: numerical)."""
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    out = ["| scenario | " + " | ".join(controllers) + " |", "|---|" + "---|" * len(controllers)]
+    for sc in scenarios:
+        cells = []
+        for c in controllers:
+            rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
+            ok = [r["steady_rms_m"] for r in rs if not r["terminated_early"] and math.isfinite(r["steady_rms_m"])]
+            ends = "".join(f"{n}{k}" for k, n in (("c", sum(r["collision"] for r in rs)),
+                                                  ("l", sum(r["formation_lost"] for r in rs)),
+                                                  ("n", sum(r["numerical_error"] for r in rs))) if n)  # fmt: skip
+            mean = format(float(np.mean(ok)), ".3g") if ok else "-"
+            cells.append(f"{mean} [{len(ok)}/{len(rs)}]" + (f" ({ends})" if ends else ""))
+        out.append(f"| {sc} | " + " | ".join(cells) + " |")
+    return out
+
+
 def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = True, figure_scenarios=None) -> str:
     """Write ``run_dir/report.md`` from ``run_dir/episodes.csv``, ``eval_meta.json`` and ``episodes/*.npz``.
 
@@ -193,6 +213,7 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
         "(collision / formation lost) loses to one that finished, and two early-ended runs tie (count 1/2).",
         "",
     ]  # fmt: skip
+    lines += ["## Overview: mean steady RMS (m) [ended / run] (early ends)", "", *overview_table(rows), ""]
     for sc in scenarios:
         lines += [f"## {sc}", ""]
         head = "| controller | n ok | lost | coll | " + " | ".join(lab for _, lab, _ in METRICS) + " |"

@@ -421,3 +421,18 @@ def test_cli_scenario_files_alone_run_only_the_files(tmp_path):
     proc = _cli("evaluate", *base, "--scenarios", "F1", "--out", str(tmp_path / "b"), patch_episodes=False)
     assert proc.returncode == 0, proc.stderr
     assert [r["scenario"] for r in results.read_rows(str(tmp_path / "b" / "episodes.csv"))] == ["F1", "mine"]
+
+
+def test_overview_table_cells():
+    from agents.report import overview_table
+
+    def row(c, s, rms, early=False, coll=False, lost=False):
+        return {"controller": c, "scenario": s, "steady_rms_m": rms, "terminated_early": early, "collision": coll,
+                "formation_lost": lost, "numerical_error": False}  # fmt: skip
+
+    rows = [row("a", "F1", 0.1), row("a", "F1", 0.3), row("b", "F1", float("nan"), True, coll=True),
+            row("b", "F1", 0.2), row("a", "F4", float("nan"), True, lost=True), row("b", "F4", 0.5)]  # fmt: skip
+    lines = overview_table(rows)
+    assert lines[0] == "| scenario | a | b |"
+    assert lines[2] == "| F1 | 0.2 [2/2] | 0.2 [1/2] (1c) |"
+    assert lines[3] == "| F4 | - [0/1] (1l) | 0.5 [1/1] |"
