@@ -56,7 +56,7 @@ class FormationVecEnv(VecEnv):
             raise RuntimeError("step_wait() called before reset()")
         B, N = self.batch.num_envs, self.n
         actions, self._actions = self._actions, None
-        obs, rew, term, trunc, info = self.batch.step(actions.reshape(B, N, 3))
+        obs, rew, term, trunc, info = self.batch.step_checked(actions.reshape(B, N, 3))
         ended = term | trunc
         infos = [{} for _ in range(self.num_envs)]
         if ended.any():

@@ -23,6 +23,10 @@ def _has_bool(x) -> bool:
 
 def check_actions(actions, shape: tuple, who: str = "actions") -> np.ndarray:
     """``actions`` as a new float64 array of ``shape`` (real, finite), else a ValueError naming ``who``."""
+    if type(actions) is np.ndarray and actions.dtype.kind == "f" and actions.shape == shape:  # the common case
+        a = actions.astype(np.float64)
+        if np.isfinite(a).all():
+            return a
     expected = f"a real (float) array of shape {shape}"
     if actions is None or isinstance(actions, (str, bytes, dict)):
         raise ValueError(f"{who} must be {expected}, got {type(actions).__name__} {actions!r:.80}")

@@ -176,9 +176,16 @@ class FormationBatch:
 
     # ------------------------------------------------------------------ stepping
     def step(self, actions):
+        """One control period of every env for actions (B, N, 3) (checked by :func:`check_actions`)."""
         if not self._started:
             raise RuntimeError("step() called before reset()")
-        a = check_actions(actions, (self.num_envs, self.n, 3))  # a float64 copy: clipped in place below
+        return self.step_checked(check_actions(actions, (self.num_envs, self.n, 3)))
+
+    def step_checked(self, a):
+        """:meth:`step` for actions a view has already passed through :func:`check_actions`: a float64 array of
+        shape (B, N, 3) owned by the batch (it is clipped in place)."""
+        if not self._started:
+            raise RuntimeError("step() called before reset()")
         if np.any(self.done):
             raise RuntimeError("step() on an environment whose episode has ended: reset it first")
         B, N = self.num_envs, self.n

@@ -63,7 +63,7 @@ class AUVFormationEnv(RenderMixin, gym.Env):
     def step(self, action):
         if not self.batch._started:
             raise RuntimeError("step() called before reset()")
-        obs, rew, term, trunc, info = self.batch.step(check_actions(action, (3,), "action")[None, None])
+        obs, rew, term, trunc, info = self.batch.step_checked(check_actions(action, (3,), "action")[None, None])
         out = {k: info[k][0, 0].item() for k in _INFO_KEYS}
         out.update({k: info[k][0].item() for k in _ENV_INFO_KEYS})
         return obs[0, 0], float(rew[0, 0]), bool(term[0]), bool(trunc[0]), out
@@ -105,7 +105,7 @@ class AUVFormationVectorEnv(VectorEnv):
         if reset_now.any():
             act[reset_now] = 0.0
             self.batch.done[reset_now] = False  # stepped once more below, then reset
-        obs, rew, term, trunc, info = self.batch.step(act)
+        obs, rew, term, trunc, info = self.batch.step_checked(act)
         if reset_now.any():
             self.batch.reset_envs(reset_now)
             obs[reset_now] = self.batch.obs[reset_now]

@@ -66,7 +66,7 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
         if unknown:
             raise ValueError(f"actions given for unknown agents {sorted(unknown)}; live agents: {self.agents}")
         act = np.stack([check_actions(actions[a], (3,), f"action of {a}") for a in self.possible_agents])[None]
-        obs, rew, term, trunc, info = self.batch.step(act)
+        obs, rew, term, trunc, info = self.batch.step_checked(act)
         agents = self.agents
         infos = {}
         for i, a in enumerate(agents):
