@@ -73,7 +73,7 @@ def test_scores_come_from_the_true_state_not_the_observation(monkeypatch):
     clean_rows, clean_trajs = ev.evaluate([_Oracle({})], **kw)
 
     store = {}
-    real_step, real_reset = FormationBatch.step, FormationBatch.reset
+    real_step, real_reset = FormationBatch.step_checked, FormationBatch.reset  # every view steps through it
     rng = np.random.default_rng(0)
 
     def corrupt(batch, obs):
@@ -90,7 +90,7 @@ def test_scores_come_from_the_true_state_not_the_observation(monkeypatch):
     def noisy_reset(self, seed=None, scenarios=None):
         return corrupt(self, real_reset(self, seed=seed, scenarios=scenarios))
 
-    monkeypatch.setattr(FormationBatch, "step", noisy_step)
+    monkeypatch.setattr(FormationBatch, "step_checked", noisy_step)
     monkeypatch.setattr(FormationBatch, "reset", noisy_reset)
     oracle = _Oracle(store)
     noisy_rows, noisy_trajs = ev.evaluate([oracle], **kw)
