@@ -65,7 +65,16 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
         unknown = set(actions) - set(self.agents)
         if unknown:
             raise ValueError(f"actions given for unknown agents {sorted(unknown)}; live agents: {self.agents}")
-        act = np.stack([check_actions(actions[a], (3,), f"action of {a}") for a in self.possible_agents])[None]
+        given = [actions[a] for a in self.possible_agents]
+        if all(type(x) is np.ndarray and x.dtype.kind == "f" and x.shape == (3,) for x in given):
+            act = np.array(given, dtype=np.float64)[None]  # the common case: one finiteness check for all agents
+            if not np.isfinite(act).all():
+                act = None
+        else:
+            act = None
+        if act is None:  # the per-agent check names the agent at fault
+            checked = [check_actions(x, (3,), f"action of {a}") for a, x in zip(self.possible_agents, given)]
+            act = np.stack(checked)[None]
         obs, rew, term, trunc, info = self.batch.step_checked(act)
         agents = self.agents
         infos = {}
