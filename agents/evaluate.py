@@ -59,7 +59,7 @@ def make_controller(name: str, config, policy_dir: str | None = None):
 
     if "=" in name:
         label, path = name.split("=", 1)
-        return NumpyPolicy.load(path, name=label)
+        return NumpyPolicy.load(path, name=label, config=config)
     if name == "lyapunov":
         return LyapunovFollower("paper", config=config)
     if name == "lyapunov-3in":
@@ -68,7 +68,7 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         path = os.path.join(policy_dir or POLICY_DIR, SHIPPED[name].format(mode=config.action_mode))
         if not os.path.exists(path):
             raise FileNotFoundError(f"no shipped policy for {name!r}: {path} (train one with python -m agents.train)")
-        return NumpyPolicy.load(path, name=name)
+        return NumpyPolicy.load(path, name=name, config=config)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz")
 
 
