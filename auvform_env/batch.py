@@ -22,6 +22,8 @@ from .random_family import random_scenario
 from .scenarios import Scenario, get_scenario
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
 
+MAX_ENVS = 1 << 20  # environments per batch (a state row each: 1M envs of 5 followers hold 0.3 GB)
+
 __all__ = ["FormationBatch", "EnvConfig", "OBS_DIM", "OBS_LOW", "OBS_HIGH", "prepare_actions"]
 
 
@@ -63,8 +65,8 @@ class FormationBatch:
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1):
-        if isinstance(num_envs, bool) or not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
-            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if isinstance(num_envs, bool) or not (isinstance(num_envs, (int, np.integer)) and 1 <= num_envs <= MAX_ENVS):
+            raise ValueError(f"num_envs must be an int in [1, {MAX_ENVS}], got {num_envs!r}")
         self.config = config
         self.num_envs = int(num_envs)
         self.n = config.n_followers

@@ -71,7 +71,7 @@ def check_number(where, v, lo=None, hi=None, lo_open=False, hi_open=False, integ
             fail(where, f"{'<' if hi_open else '<='} {_fmt(hi)}{u}" if hi is not None else f"finite{u}", v)
         if not math.isfinite(v):
             fail(where, f"finite{u}", v)
-        v = float(v)
+        v = float(v) + 0.0  # -0.0 -> 0.0: numpy's samplers refuse a range (0, -0.0)
         if mag is not None and not abs(v) <= mag:
             fail(where, f"finite with |x| <= {_fmt(mag)}{u}", v)
     if hi is not None and not (v < hi if hi_open else v <= hi):
@@ -95,22 +95,23 @@ def number(obj, name, lo=None, hi=None, lo_open=False, hi_open=False, integer=Fa
     v = getattr(obj, name)
     if type(v) is float and not integer:  # the fast path: a float within its bounds
         if (lo is None or (v > lo if lo_open else v >= lo)) and (hi is None or (v < hi if hi_open else v <= hi)):
-            if v - v == 0.0 and (mag is None or abs(v) <= mag):
+            if v - v == 0.0 and (mag is None or abs(v) <= mag) and v != 0.0:
                 return v
     out = check_number(label(obj, name), v, lo, hi, lo_open, hi_open, integer, unit, allow_none, mag)
-    if type(out) is not type(v):
+    if type(out) is not type(v) or out == 0.0:  # normalised (int -> float, -0.0 -> 0.0): store it
         object.__setattr__(obj, name, out)
     return out
 
 
 def check_vector(where, v, n, lo=None, hi=None, lo_open=False, meaning="", allow_none=False):
     """A tuple of ``n`` finite floats within [lo, hi] (``lo_open``: > lo) from the sequence ``v``."""
-    if type(v) is tuple and len(v) == n:  # the fast path: a tuple of floats within bounds (NaN fails it)
+    fast = type(v) is tuple and len(v) == n and all(type(x) is float for x in v) and 0.0 not in v
+    if fast:  # floats within bounds (NaN fails it; a zero takes the slow path, which turns -0.0 into 0.0)
         lo_ = -math.inf if lo is None else lo
         hi_ = math.inf if hi is None else hi
-        if (lo_open or lo is None) and all(isinstance(x, float) and lo_ < x <= hi_ and x < math.inf for x in v):
-            return v  # floats (numpy's float64 too) are kept as given
-        if not (lo_open or lo is None) and all(isinstance(x, float) and lo_ <= x <= hi_ and x < math.inf for x in v):
+        if (lo_open or lo is None) and all(lo_ < x <= hi_ and x < math.inf for x in v):
+            return v  # Python floats within bounds are kept as given
+        if not (lo_open or lo is None) and all(lo_ <= x <= hi_ and x < math.inf for x in v):
             return v
     if v is None and allow_none:
         return None
@@ -127,7 +128,7 @@ def check_vector(where, v, n, lo=None, hi=None, lo_open=False, meaning="", allow
     for x in v:
         if not is_number(x) or (isinstance(x, int) and not (-(2**1000) < x < 2**1000)):
             bad()
-        x = float(x)
+        x = float(x) + 0.0  # -0.0 -> 0.0 (numpy samplers refuse a range ending at -0.0)
         if not math.isfinite(x) or (lo is not None and not (x > lo if lo_open else x >= lo)) or (
             hi is not None and x > hi
         ):
