@@ -15,11 +15,14 @@ import numpy as np
 from ._jit import get_num_threads, kernel
 from .actions import check_actions
 from .config import EnvConfig
+from .global_state import global_state
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observe, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
+from .perceive import MODE_CODES, perceive, perception_buffers
 from .random_family import random_scenario
 from .scenarios import Scenario, get_scenario
+from .sensing import Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 MAX_ENVS = 1 << 20  # environments per batch (a state row each: 1M envs of 5 followers hold 0.3 GB)
@@ -55,13 +58,18 @@ class FormationBatch:
 
     ``reset(seed)`` seeds every environment (env b draws from ``SeedSequence(seed).spawn``),
     ``step(actions)`` takes actions of shape (B, N, 3) in [-1, 1] and returns
-    ``obs (B, N, OBS_DIM), reward (B, N), terminated (B,), truncated (B,), info`` where info
+    ``obs (B, N, D), reward (B, N), terminated (B,), truncated (B,), info`` (D = ``layout.dim``) where info
     holds per-env/per-follower arrays. Environments that end stay ended until
     ``reset_envs(mask)``; the wrappers choose when (auto-reset policy).
 
     The true state is public for recording and scoring: ``y`` (B, 6 + 6N) poses and velocities
     (leader first), ``t`` (B,), ``aux`` (B, N + 1, 10) commands/forces of the last period, and
     ``errors`` (B, N, 3) the true Eq. 24 errors at the current state (never the observation).
+
+    Perception (:mod:`auvform_env.perceive`): after every world step the sensors step
+    (:attr:`sensing`, seeded from each env's generator by spawned children, so sensing never changes the
+    scenarios drawn), then the observation of ``config.layout`` is built; layout 1 under ideal sensing is
+    the original kernel alone. :meth:`state` is the global state of every env (:mod:`auvform_env.global_state`).
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1):
@@ -80,11 +88,24 @@ class FormationBatch:
         self.max_steps = np.zeros(B, dtype=np.int64)
         self.packer = WorldPacker(B, N)
         self.seen = observed_buffers(B, N)  # observation + true errors of the current state
+        self.layout = config.layout
+        self.sensing = Sensing(config.sensing, B, N, config.control_dt)
+        self._sense_mode = MODE_CODES[config.sensing.mode]
+        # layout 1 under ideal sensing is observe()'s table itself; everything else goes through perceive()
+        self._perceived = self.layout.version == 2 or self.sensing.active
+        self.perceived = perception_buffers(B, N, self.layout.n_neighbours if self.layout.version == 2 else 0)
+        sc = config.sensing.scanner
+        self._nb_geom = (float(sc.max_range_m), 0.5 * float(sc.fov_rad))
+        self._obs_lo = self.layout.low if self.layout.version == 2 else np.concatenate(
+            [OBS_LOW, np.zeros(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
+        self._obs_hi = self.layout.high if self.layout.version == 2 else np.concatenate(
+            [OBS_HIGH, np.ones(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
         self.aux = np.zeros((B, N + 1, N_AUX))
         self.done = np.ones(B, dtype=bool)
         self.scenarios: list = [None] * B
         self._rngs = [np.random.default_rng() for _ in range(B)]
         self._ok = np.ones(B, dtype=bool)
+        self._all = np.arange(B, dtype=np.int64)
         self._started = False
         self.gains = self.plant = self.limits = self.reward_rec = None  # kernel records, set at the first reset
         self.step_limit = None  # optional cap on steps per episode (Gymnasium's max_episode_steps)
@@ -96,7 +117,12 @@ class FormationBatch:
 
     @property
     def obs(self):
-        return self.seen.obs
+        """(B, N, D) the current observation of ``layout`` (a view of the kernels' buffer)."""
+        if not self._perceived:
+            return self.seen.obs
+        if self.layout.version == 1:
+            return self.perceived.obs[:, :, :OBS_DIM]
+        return self.perceived.obs
 
     @property
     def errors(self):
@@ -118,6 +144,21 @@ class FormationBatch:
     def seed(self, seed=None):
         ss = np.random.SeedSequence(seed)
         self._rngs = [np.random.default_rng(s) for s in ss.spawn(self.num_envs)]
+        if self.sensing.active:
+            self.sensing.seed(self._rngs)
+
+    def _perceive(self, envs, reset):
+        if self.sensing.active:
+            (self.sensing.reset if reset else self.sensing.step)(self.t, self.y, envs)
+        if self._perceived:
+            perceive(self.y, self.t, self.world.slots, self.gains.a, self.seen.finite, reset, envs, self._sense_mode,
+                     self.sensing.out, self.perceived, self.seen.obs, self._obs_lo, self._obs_hi, *self._nb_geom)
+
+    def state(self) -> np.ndarray:
+        """(B, 12 + 11 N) float32 global state of every env (:mod:`auvform_env.global_state`)."""
+        if not self._started:
+            raise RuntimeError("state() called before reset()")
+        return global_state(self.y, self.t, self.world, self.errors)
 
     def _scenario_for(self, b) -> Scenario:
         cfg = self.config
@@ -175,6 +216,7 @@ class FormationBatch:
             self.reward_rec = RewardRec(c.c_phi, c.c_u, self.gains.w_phi, c.lost_bound, c.safety_radius,
                                         tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]))  # fmt: skip
         observe(self.y, self.t, self.world, self.gains.a, self.seen, idx)
+        self._perceive(idx, True)
 
     # ------------------------------------------------------------------ stepping
     def step(self, actions):
@@ -203,6 +245,7 @@ class FormationBatch:
         self.t += self.config.control_dt
         self.steps += 1
         observe(self.y, self.t, self.world, self.gains.a, self.seen)
+        self._perceive(self._all, False)
         out = outcome_buffers(B, N)
         outcome(self.errors, a, self.pos_err, self.min_sep, self._ok, self.seen.finite, self.steps, self.max_steps,
                 self.reward_rec, out, self.done)  # fmt: skip

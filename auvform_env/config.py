@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
 from . import validate as V
 from .params import LIMITS
+from .perceive import LAYOUTS, MAX_NEIGHBOURS, ObsLayout
 from .random_family import RandomSpec
 from .scenarios import SCENARIOS, Scenario
+from .sensing import MODES, SensingSpec
 
 ACTION_MODES = ("velocity", "force")
 
@@ -55,6 +57,14 @@ class EnvConfig:
     random: the RandomSpec of the random family. rmap: the leader's Eq. 10 map.
     leader_recovery: stop-and-turn heading recovery of the leader when |e3| nears pi/2 (on by
         default: without it a leader pushed past pi/2 tracks the path backwards).
+    obs_layout: 2 (default: the layout 1 entries, the age and validity of the leader information and the
+        neighbour block, :mod:`auvform_env.perceive`) or 1 (the 15 floats of release 0.1, which policies
+        trained on it expect; under sensing its entries come from the sensed leader estimate too).
+    n_neighbours: K, the neighbour slots of layout 2 (0-64; default 3). Layout 1 has none.
+    sensing: ``"ideal"`` (default, the paper's exact values), ``"scanner"``, ``"acoustic"``,
+        ``"scanner+acoustic"``, a dict ``{"mode": ..., "scanner": {...}, "acoustic": {...}}`` or a
+        :class:`~auvform_env.sensing.SensingSpec` (:mod:`auvform_env.sensing`); stored as a SensingSpec.
+        Its scanner's ``n_neighbours`` is set to this config's.
     """
 
     scenario: object = "F1"
@@ -72,6 +82,9 @@ class EnvConfig:
     rmap: str = "robust"
     single: bool = False  # one follower's view: one slot per episode, the other followers absent
     leader_recovery: bool = True  # the leader's heading recovery (control.leader_recovery_law)
+    obs_layout: int = 2
+    n_neighbours: int = 3
+    sensing: object = "ideal"
 
     _label_prefix = ""  # options are named as passed: "control_dt must be ...", not "EnvConfig.control_dt"
 
@@ -100,6 +113,15 @@ class EnvConfig:
         V.number(self, "duration", lo=0.0, lo_open=True, hi=1e6, unit="s", allow_none=True)
         V.flag(self, "leader_recovery")
         V.flag(self, "single")
+        V.number(self, "obs_layout", lo=min(LAYOUTS), hi=max(LAYOUTS), integer=True)
+        V.number(self, "n_neighbours", lo=0, hi=MAX_NEIGHBOURS, integer=True)
+        try:
+            spec = SensingSpec.from_options(self.sensing)
+        except ValueError as exc:
+            raise ValueError(f"sensing: {exc} (sensing is one of {list(MODES)}, a dict or a SensingSpec)") from None
+        if spec.scanner.n_neighbours != self.n_neighbours:
+            spec = replace(spec, scanner=replace(spec.scanner, n_neighbours=int(self.n_neighbours)))
+        object.__setattr__(self, "sensing", spec)
         if isinstance(self.random, dict):
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):
@@ -121,6 +143,11 @@ class EnvConfig:
             return self.random.n_followers
         s = self.scenario if isinstance(self.scenario, Scenario) else SCENARIOS[self.scenario]
         return s.n_followers
+
+    @property
+    def layout(self) -> ObsLayout:
+        """The observation layout of this config (version and neighbour slots)."""
+        return ObsLayout(self.obs_layout, self.n_neighbours)
 
     def scale(self) -> np.ndarray:
         if self.action_scale is not None:

@@ -1,10 +1,10 @@
 """Gymnasium views: one follower (``AUVFormation-v0``) and its natively batched vector env.
 
-``AUVFormation-v0`` is one follower's view of the ParallelEnv: the same 15-float observation
-and 3-float action. Each episode draws the scenario (``scenario="random"``, default) or one
-slot of a named scenario (``scenario="F1"``); the other followers are absent, which changes
-nothing for this follower since its observation holds only itself, the leader and its slot.
-A policy trained here drops into any follower of the ParallelEnv unchanged.
+``AUVFormation-v0`` is one follower's view of the ParallelEnv: the same observation (layout 2 by
+default, :mod:`auvform_env.perceive`; ``obs_layout=1`` for the 15 floats of layout 1) and 3-float
+action. Each episode draws the scenario (``scenario="random"``, default) or one slot of a named scenario
+(``scenario="F1"``); the other followers are absent (its neighbour block holds at most the leader). A policy trained here drops into any follower of the ParallelEnv unchanged. The
+vector env's ``state()`` is the batched global state (:mod:`auvform_env.global_state`).
 
 Options: those of :class:`auvform_env.batch.EnvConfig`.
 """
@@ -20,7 +20,7 @@ from . import validate as V
 from .actions import check_actions
 from .batch import FormationBatch
 from .config import EnvConfig
-from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
+from .global_state import state_space
 from .rendering_env import RenderMixin
 
 _INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped")
@@ -46,10 +46,14 @@ class AUVFormationEnv(RenderMixin, gym.Env):
             raise ValueError(f"render_mode must be one of [None, 'rgb_array', 'human'], got {render_mode!r}")
         self.config = _config(options)
         self.batch = FormationBatch(self.config, 1)
-        self.observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        self.observation_space = self.config.layout.space()
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.render_mode = render_mode
         self._renderer = None
+
+    def state(self):
+        """The global state of this env (:mod:`auvform_env.global_state`, N = 1)."""
+        return self.batch.state()[0]
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -83,7 +87,8 @@ class AUVFormationVectorEnv(VectorEnv):
         self.batch.step_limit = max_episode_steps
         self.num_envs = self.batch.num_envs
         self.render_mode = render_mode
-        self.single_observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        self.single_observation_space = self.config.layout.space()
+        self.single_state_space = state_space(1)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
@@ -117,6 +122,10 @@ class AUVFormationVectorEnv(VectorEnv):
         out = {k: info[k][:, 0] for k in _INFO_KEYS}
         out.update({k: info[k] for k in _ENV_INFO_KEYS})
         return obs[:, 0], rew[:, 0], term, trunc, out
+
+    def state(self):
+        """(num_envs, 12 + 11) float32: every env's global state (:mod:`auvform_env.global_state`), batched."""
+        return self.batch.state()
 
     def render(self):
         from .rendering_env import FrameRenderer

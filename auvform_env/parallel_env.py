@@ -1,13 +1,16 @@
 """PettingZoo ParallelEnv: the followers are the agents; the leader is part of the world.
 
-Agents ``follower_0 ... follower_{N-1}``; observation and action of each as documented in
-:mod:`auvform_env.batch` (15 floats; 3 actions in [-1, 1]). Reward per follower:
+Agents ``follower_0 ... follower_{N-1}``; observation of each as documented in :mod:`auvform_env.perceive`
+(layout 2, default: 19 + 6 n_neighbours floats) or :mod:`auvform_env.observe` (``obs_layout=1``: 15 floats), 3
+actions in [-1, 1]. ``state()`` / ``state_space``: the global state for centralised critics
+(:mod:`auvform_env.global_state`). Reward per follower:
 ``-(e_x^2 + e_y^2) - c_phi e_phi^2 - c_u |action|^2`` (Eq. 24 error). Episode end: truncated
 at the scenario duration; terminated when the formation is lost (|e_xy| > lost_bound), on a
 collision (two vehicles closer than safety_radius), or on numerical blow-up
 (``info["numerical_error"]``). Every agent ends together.
 
-Version history: v0 (0.1.0) first release, observation layout 1.
+Version history: v0 (0.1.0) first release, observation layout 1; (0.3.0) layout 2 the default, layout 1
+selectable, sensing models, ``state()``.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pettingzoo import ParallelEnv
 from .actions import check_actions
 from .batch import FormationBatch
 from .config import EnvConfig
-from .observe import OBS_DIM, OBS_HIGH, OBS_LOW
+from .global_state import state_space
 from .rendering_env import RenderMixin
 
 
@@ -35,12 +38,13 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
         self.render_mode = render_mode
         self.batch = FormationBatch(self.config, 1)
         self.possible_agents = [f"follower_{i}" for i in range(self.batch.n)]
+        self.state_space = state_space(self.batch.n)
         self.agents = []
         self._renderer = None
 
     @functools.cache  # noqa: B019 - PettingZoo's documented pattern
     def observation_space(self, agent):
-        return gymnasium.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        return self.config.layout.space()
 
     @functools.cache  # noqa: B019
     def action_space(self, agent):
@@ -103,7 +107,9 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def state(self):
-        return self.batch.y[0].astype(np.float32)
+        """The global state (:mod:`auvform_env.global_state`): every pose and velocity, slot points, the
+        leader's reference, true errors, time."""
+        return self.batch.state()[0]
 
 
 def parallel_env(scenario="F1", render_mode=None, **options):

@@ -193,7 +193,9 @@ class AcousticParams:
     packet_s (s): packet (transmit) time, 1 s (the issue's default). A WHOI Micro-Modem packet takes about
         3 s at its 80-5400 bit/s rates (Freitag et al., "The WHOI Micro-Modem", OCEANS 2005); 1 s stands for
         a short state packet (6 floats) at the faster PSK rates. Set packet_s=3, msg_period_s>=3 for the
-        slow FSK rate.
+        slow FSK rate. 0 is allowed (an idealised instantaneous packet).
+    latency_s (s): further send-to-receive latency on top of the packet and travel times (queueing,
+        processing, a relay), 0 by default; the degradation study sweeps the total delay with it.
     sound_speed (m/s): 1500 m/s, the nominal speed of sound in sea water (1450-1550 m/s with temperature,
         salinity and depth).
     max_range_m (m): beyond it a message is lost; 3000 m, the order of the Micro-Modem's reported ranges
@@ -204,19 +206,21 @@ class AcousticParams:
         ``loss`` when given ``burst=True``).
 
     Delay: a message sent at t_s to a follower at (true) range d is delivered at the first control step
-    t >= t_s + d / sound_speed + packet_s; the range is taken at the send time (at 1500 m/s the vehicles
-    move millimetres meanwhile). The message holds the leader's true state at t_s (no navigation error).
+    t >= t_s + d / sound_speed + packet_s + latency_s; the range is taken at the send time (at 1500 m/s the
+    vehicles move millimetres meanwhile). The message holds the leader's true state at t_s (no navigation error).
     """
 
     msg_period_s: float = 2.0
     packet_s: float = 1.0
+    latency_s: float = 0.0
     sound_speed: float = 1500.0
     max_range_m: float = 3000.0
     loss: float = 0.1
     burst: GilbertElliott | None = None
 
     def __post_init__(self):
-        _number(self, "packet_s", "s", lo=0.0, lo_open=True)
+        _number(self, "packet_s", "s", lo=0.0)
+        _number(self, "latency_s", "s", lo=0.0)
         _number(self, "msg_period_s", "s", lo=0.0, lo_open=True)
         if self.msg_period_s < self.packet_s:
             raise ValueError(f"AcousticParams.msg_period_s must be >= packet_s ({self.packet_s:g} s): a modem sends "
@@ -309,7 +313,7 @@ class SensingRec(NamedTuple):
     scan_period: float  # s
     ac_on: bool
     msg_period: float  # s
-    packet_s: float  # s
+    packet_s: float  # s: packet time + latency
     sound_speed: float  # m/s
     ac_range: float  # m
     loss: float
@@ -325,7 +329,8 @@ def sensing_rec(spec: SensingSpec) -> SensingRec:
     s, a = spec.scanner, spec.acoustic
     ge = a.burst if a.burst is not None else GilbertElliott()
     return SensingRec(spec.scanner_on, s.sigma_range_m, s.sigma_range_frac, s.sigma_bearing_rad, s.sigma_heading_rad,
-                      s.max_range_m, 0.5 * s.fov_rad, 1.0 / s.rate_hz, spec.acoustic_on, a.msg_period_s, a.packet_s,
+                      s.max_range_m, 0.5 * s.fov_rad, 1.0 / s.rate_hz, spec.acoustic_on, a.msg_period_s,
+                      a.packet_s + a.latency_s,
                       a.sound_speed, a.max_range_m, a.loss, a.burst is not None, ge.p_good_to_bad, ge.p_bad_to_good,
                       ge.loss_in_bad, ge.loss_in_good, ge.pi_bad)  # fmt: skip
 
@@ -375,7 +380,7 @@ def ring_size(acoustic: AcousticParams, control_dt: float) -> int:
     """In-flight slots per follower (3 with the defaults): a message holds one from its send until the step at
     which it arrives, at most packet_s + max_range_m / sound_speed + control_dt later; broadcasts fall on
     distinct control steps at least max(control_dt, msg_period_s - control_dt) apart."""
-    span = acoustic.packet_s + acoustic.max_range_m / acoustic.sound_speed + 2.0 * control_dt
+    span = acoustic.packet_s + acoustic.latency_s + acoustic.max_range_m / acoustic.sound_speed + 2.0 * control_dt
     return int(math.ceil(span / max(control_dt, acoustic.msg_period_s - control_dt))) + 1
 
 

@@ -70,7 +70,8 @@ def env_records() -> dict:
             rewards.append([rew[ag] for ag in env.possible_agents])
         key = f"env/{name}/{seed}/" + ",".join(f"{k}={v}" for k, v in sorted(opts.items()))
         out[key + "/reward"] = np.asarray(rewards)
-        out[key + "/last_obs"] = np.stack([obs[a] for a in env.possible_agents]).astype(float)
+        # layout 2 (the default since 0.3) begins with layout 1's 15 entries, which must not change
+        out[key + "/last_obs"] = np.stack([obs[a][:15] for a in env.possible_agents]).astype(float)
     vec = gym.make_vec("AUVFormation-v0", num_envs=16, vectorization_mode="vector_entry_point")
     obs, _ = vec.reset(seed=3)
     rng = np.random.default_rng(3)
@@ -79,7 +80,7 @@ def env_records() -> dict:
         obs, r, term, trunc, _ = vec.step(rng.uniform(-1.2, 1.2, (16, 3)).astype(np.float32))
         rew.append(r)
     out["vec/reward"] = np.asarray(rew)
-    out["vec/last_obs"] = obs.astype(float)
+    out["vec/last_obs"] = obs[:, :15].astype(float)
     return out
 
 

@@ -372,8 +372,8 @@ FIELDS = {
     ScannerParams: {"sigma_range_m": [-0.1], "sigma_range_frac": [-0.01, 1.5], "sigma_bearing_rad": [-1e-3, 4.0],
                     "sigma_heading_rad": [-1.0, 3.5], "max_range_m": [0.0, -1.0], "fov_rad": [0.0, 7.0, -1.0],
                     "rate_hz": [0.0, -5.0]},
-    AcousticParams: {"msg_period_s": [0.0, -2.0, 0.5], "packet_s": [0.0, -1.0], "sound_speed": [0.0, -1500.0],
-                     "max_range_m": [0.0, -1.0], "loss": [-0.1, 1.1]},
+    AcousticParams: {"msg_period_s": [0.0, -2.0, 0.5], "packet_s": [-1.0], "latency_s": [-0.5],
+                     "sound_speed": [0.0, -1500.0], "max_range_m": [0.0, -1.0], "loss": [-0.1, 1.1]},
     GilbertElliott: {"p_good_to_bad": [-0.1, 1.5], "p_bad_to_good": [-0.1, 1.5], "loss_in_bad": [-0.5, 2.0],
                      "loss_in_good": [-0.5, 2.0]},
 }  # fmt: skip

@@ -1,0 +1,361 @@
+"""Observation layout 2: what a follower perceives of the leader and of its neighbours (option ``obs_layout=2``).
+
+Layout 2 (float32, ``19 + 6 K`` entries for ``n_neighbours = K``; 37 with the default K = 3):
+
+=========  =================  ======  ===============  ==============================================================
+index      name               unit    range            meaning
+=========  =================  ======  ===============  ==============================================================
+0-14       (layout 1)                                  :mod:`auvform_env.observe`'s table (e_x, e_y, e_phi, sin_psi,
+                                                       cos_psi, u_i, v_i, r_i, u, v, r, rho_d, sin/cos phi_d,
+                                                       phi_d_rate), computed from the follower's *leader estimate*
+15         leader_pose_age    s       [0, 1000]        age of the leader pose in 0-4 (0 under ideal sensing)
+16         leader_vel_age     s       [0, 1000]        age of the leader velocities in 8-10 (0 under ideal sensing)
+17         leader_pose_valid  -       {0, 1}           1 once the follower has any leader pose (else 0-4 = 0, 0, 0,
+                                                       0, 1)
+18         leader_vel_valid   -       {0, 1}           1 once it has leader velocities (else 8-10 = 0)
+19 + 6k    nb{k}_x            m       [-50, 50]        neighbour k (k-th nearest), position, follower frame, ahead
+20 + 6k    nb{k}_y            m       [-50, 50]        ... to port
+21 + 6k    nb{k}_u            m/s     [-20, 20]        its earth-frame velocity minus the follower's, follower frame
+22 + 6k    nb{k}_v            m/s     [-20, 20]        ... (0 while not yet estimated, see below)
+23 + 6k    nb{k}_is_leader    -       {0, 1}           1 if neighbour k is the leader
+24 + 6k    nb{k}_mask         -       {0, 1}           1 if slot k holds a vehicle; else the slot is all zeros
+=========  =================  ======  ===============  ==============================================================
+
+Neighbours are the K nearest other vehicles (other followers and, when sensed, the leader), nearest first (ties
+by index, the leader first), within the scanner's range and field of view (:class:`~auvform_env.sensing.
+ScannerParams`), zero-padded with mask 0 when fewer are visible.
+
+Under each ``sensing`` mode (:mod:`auvform_env.sensing`):
+
+- ``"ideal"`` (default): everything exact and current; the first 15 entries equal layout 1 bit for bit.
+- ``"scanner"``: the leader estimate is the pose of the last scan that saw the leader (range, bearing and
+  relative heading turned into an earth-frame pose with the follower's own pose at the scan), held until the
+  next one that does; no leader velocities (entries 8-10 = 0, 18 = 0). Neighbours are those of the last scan,
+  held in the earth frame; their velocities are the difference of their positions in the last two scans that
+  saw them over the scan interval (the scanner tracks identities; noise sqrt(2) sigma_range / scan period), 0
+  at the first sighting.
+- ``"acoustic"``: the leader estimate is the last message received (pose and velocities at its send time, aged
+  by ``msg_age``); neighbours (other followers only: the leader is known only by the modem) are exact.
+- ``"scanner+acoustic"``: pose from the scanner, velocities from the last message.
+
+A follower's own pose and velocities are taken as known exactly (its navigation: INS/DVL), so held
+earth-frame estimates are re-expressed in its current frame at every step. Nothing here dead-reckons the
+leader: that is the controller's estimator (:mod:`baselines.brains`), so analytic and learned followers get
+the same information. Rewards, ends and scores use the true state (:mod:`auvform_env.outcome`).
+
+Cost: O(N (N + K)) per env and step for ideal neighbours (N = 64: ~4,500 distance and selection steps per
+env and step, ~0.5 the cost of integrating them); O(N K^2) with the scanner, whose O(N^2) scan runs at its
+rate in :mod:`auvform_env.sensing`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ._jit import get_num_threads, inlined, kernel, parallel_kernel, prange, renamed
+from .dynamics import jit_wrap_angle
+from .formation import formation_error_cs, slot
+from .observe import OBS_DIM as OBS_DIM_V1
+from .observe import OBS_HIGH as OBS_HIGH_V1
+from .observe import OBS_NAMES as OBS_NAMES_V1
+from .observe import PARALLEL_MIN_ENVS
+
+LAYOUTS = (1, 2)
+MAX_NEIGHBOURS = 64
+LEADER_FIELDS = ("leader_pose_age", "leader_vel_age", "leader_pose_valid", "leader_vel_valid")
+NEIGHBOUR_FIELDS = ("x", "y", "u", "v", "is_leader", "mask")
+NB0 = OBS_DIM_V1 + len(LEADER_FIELDS)  # index of the first neighbour entry (19)
+NBW = len(NEIGHBOUR_FIELDS)
+AGE_MAX = 1000.0  # s
+
+
+@dataclass(frozen=True)
+class ObsLayout:
+    """An observation layout: version, neighbour count, names and bounds (what a policy file records)."""
+
+    version: int = 2
+    n_neighbours: int = 3
+
+    def __post_init__(self):
+        if self.version not in LAYOUTS:
+            raise ValueError(f"obs_layout must be one of {list(LAYOUTS)}, got {self.version!r}")
+        if self.version == 1:
+            object.__setattr__(self, "n_neighbours", 0)
+
+    @property
+    def names(self) -> tuple:
+        if self.version == 1:
+            return OBS_NAMES_V1
+        nb = tuple(f"nb{k}_{f}" for k in range(self.n_neighbours) for f in NEIGHBOUR_FIELDS)
+        return OBS_NAMES_V1 + LEADER_FIELDS + nb
+
+    @property
+    def dim(self) -> int:
+        return OBS_DIM_V1 if self.version == 1 else NB0 + NBW * self.n_neighbours
+
+    @property
+    def high(self) -> np.ndarray:
+        if self.version == 1:
+            return OBS_HIGH_V1.copy()
+        nb = np.tile(np.array([50, 50, 20, 20, 1, 1], dtype=np.float32), self.n_neighbours)
+        return np.concatenate([OBS_HIGH_V1, np.array([AGE_MAX, AGE_MAX, 1, 1], dtype=np.float32), nb])
+
+    @property
+    def low(self) -> np.ndarray:
+        lo = -self.high
+        lo[11] = 0.0  # rho_d
+        if self.version == 2:
+            lo[OBS_DIM_V1 : NB0] = 0.0
+            lo[NB0 + 4 :: NBW] = 0.0  # is_leader
+            lo[NB0 + 5 :: NBW] = 0.0  # mask
+        return lo
+
+    def space(self):
+        import gymnasium
+
+        return gymnasium.spaces.Box(self.low, self.high, shape=(self.dim,), dtype=np.float32)
+
+    def describe(self) -> dict:
+        return {"obs_layout_version": self.version, "n_neighbours": self.n_neighbours, "obs_dim": self.dim,
+                "obs_names": list(self.names)}  # fmt: skip
+
+
+class Perception(NamedTuple):
+    """Per-env buffers of layout 2 (B envs, N followers, K neighbour slots, L = K + 1 scan entries)."""
+
+    obs: np.ndarray  # (B, N, 19 + 6K) float32: the layout of the module docstring
+    lead: np.ndarray  # (B, N, 6) leader estimate, earth frame: x, y, phi (m, rad), u, v, r (m/s, rad/s)
+    pose_t: np.ndarray  # (B, N) time of the pose estimate (s)
+    vel_t: np.ndarray  # (B, N) time of the velocity estimate (s)
+    pose_ok: np.ndarray  # (B, N) bool
+    vel_ok: np.ndarray  # (B, N) bool
+    sc_id: np.ndarray  # (B, N, L) int64 vehicle of each entry of the last scan (0 leader, 1 + k follower k; -1 none)
+    sc_p: np.ndarray  # (B, N, L, 2) its earth-frame position at that scan (m)
+    sc_v: np.ndarray  # (B, N, L, 2) its earth-frame velocity estimate (m/s)
+    sc_vok: np.ndarray  # (B, N, L) bool: the velocity is estimated (seen in the scan before too)
+    sc_r: np.ndarray  # (B, N, L) measured range (m): the ordering key
+    sc_t: np.ndarray  # (B, N) time of the last scan (s)
+    pv_id: np.ndarray  # (B, N, L) the scan before: ids
+    pv_p: np.ndarray  # (B, N, L, 2) and positions
+    best: np.ndarray  # (B, N, K + 1, 2) scratch: (range, index) of the K nearest so far
+
+
+def perception_buffers(B: int, N: int, K: int) -> Perception:
+    L = K + 1
+    z = lambda *s: np.zeros(s)  # noqa: E731
+    ids = lambda: np.full((B, N, L), -1, dtype=np.int64)  # noqa: E731
+    return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N), z(B, N),
+                      np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
+                      z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
+                      z(B, N, K + 1, 2))  # fmt: skip
+
+
+@inlined
+def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader):
+    """Neighbour slot k of ob from earth-frame offsets (position, velocity) and the follower's cos/sin heading."""
+    q = NB0 + NBW * k
+    ob[q] = c * dx + s * dy
+    ob[q + 1] = -s * dx + c * dy
+    ob[q + 2] = c * dvx + s * dvy
+    ob[q + 3] = -s * dvx + c * dvy
+    ob[q + 4] = 1.0 if is_leader else 0.0
+    ob[q + 5] = 1.0
+
+
+def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov):
+    """Layout 2 for the envs in ``envs`` after the world step (or a reset) and the sensors' step.
+
+    mode: 0 ideal, 1 scanner, 2 acoustic, 3 scanner + acoustic. ``obs_v1`` is layout 1 of the same state
+    (:func:`auvform_env.observe.observe`), copied under ideal sensing so that both layouts agree bit for bit.
+    Envs whose state is not finite keep their previous observation.
+    """
+    scan_on = mode == 1 or mode == 3
+    ac_on = mode == 2 or mode == 3
+    n = slots.shape[1]
+    K = (ps.obs.shape[2] - NB0) // NBW
+    L = K + 1
+    for i in prange(envs.shape[0]):
+        b = envs[i]
+        tb = t[b]
+        if reset:
+            for j in range(n):
+                ps.pose_ok[b, j] = False
+                ps.vel_ok[b, j] = False
+                ps.sc_t[b, j] = -math.inf
+                for q in range(6):
+                    ps.lead[b, j, q] = 0.0
+                for m in range(L):
+                    ps.sc_id[b, j, m] = -1
+                    ps.pv_id[b, j, m] = -1
+        if not finite[b]:
+            continue
+        for j in range(n):
+            o = 6 + 6 * j
+            xj, yj, pj, uj, vj = y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4]
+            cj, sj = np.cos(pj), np.sin(pj)
+            vxj, vyj = cj * uj - sj * vj, sj * uj + cj * vj  # own earth-frame velocity
+            ob = ps.obs[b, j]
+            # ------------------------------------------------ the leader estimate and the formation block
+            if mode == 0:
+                for q in range(OBS_DIM_V1):
+                    ob[q] = obs_v1[b, j, q]
+                ob[15] = ob[16] = 0.0
+                ob[17] = ob[18] = 1.0
+            else:
+                new_scan = scan_on and sensed.scan_t[b, j] == tb
+                if new_scan and sensed.leader_valid[b, j]:
+                    xr, yr = sensed.leader[b, j, 3], sensed.leader[b, j, 4]
+                    ps.lead[b, j, 0] = xj + cj * xr - sj * yr
+                    ps.lead[b, j, 1] = yj + sj * xr + cj * yr
+                    ps.lead[b, j, 2] = jit_wrap_angle(pj + sensed.leader[b, j, 2])
+                    ps.pose_t[b, j] = tb
+                    ps.pose_ok[b, j] = True
+                if ac_on and sensed.have_msg[b, j]:
+                    if not scan_on:
+                        ps.lead[b, j, 0] = sensed.msg[b, j, 0]
+                        ps.lead[b, j, 1] = sensed.msg[b, j, 1]
+                        ps.lead[b, j, 2] = sensed.msg[b, j, 2]
+                        ps.pose_t[b, j] = sensed.msg_sent_t[b, j]
+                        ps.pose_ok[b, j] = True
+                    ps.lead[b, j, 3] = sensed.msg[b, j, 3]
+                    ps.lead[b, j, 4] = sensed.msg[b, j, 4]
+                    ps.lead[b, j, 5] = sensed.msg[b, j, 5]
+                    ps.vel_t[b, j] = sensed.msg_sent_t[b, j]
+                    ps.vel_ok[b, j] = True
+                vel_ok = ps.vel_ok[b, j]
+                rl = ps.lead[b, j, 5] if vel_ok else 0.0
+                phi_d, dphi_d = slot(slots[b, j, 1], slots[b, j, 2], slots[b, j, 3], tb,
+                                     ps.lead[b, j, 2] if ps.pose_ok[b, j] else 0.0, rl)  # fmt: skip
+                cd, sd = np.cos(phi_d), np.sin(phi_d)
+                if ps.pose_ok[b, j]:
+                    xl, yl, pl = ps.lead[b, j, 0], ps.lead[b, j, 1], ps.lead[b, j, 2]
+                    cphi, sphi = np.cos(pl), np.sin(pl)
+                    ex, ey, ephi = formation_error_cs(xl, yl, xj, yj, pj, cd * cphi - sd * sphi, sd * cphi + cd * sphi,
+                                                      cj, sj, pl, slots[b, j, 0], a)  # fmt: skip
+                    ob[0], ob[1], ob[2] = ex, ey, ephi
+                    ob[3], ob[4] = sphi * cj - cphi * sj, cphi * cj + sphi * sj
+                    ob[15] = tb - ps.pose_t[b, j]
+                    ob[17] = 1.0
+                else:
+                    ob[0] = ob[1] = ob[2] = ob[3] = 0.0
+                    ob[4] = 1.0
+                    ob[15] = 0.0
+                    ob[17] = 0.0
+                ob[5], ob[6], ob[7] = uj, vj, y[b, o + 5]
+                if vel_ok:
+                    ob[8], ob[9], ob[10] = ps.lead[b, j, 3], ps.lead[b, j, 4], rl
+                    ob[16] = tb - ps.vel_t[b, j]
+                    ob[18] = 1.0
+                else:
+                    ob[8] = ob[9] = ob[10] = 0.0
+                    ob[16] = 0.0
+                    ob[18] = 0.0
+                ob[11], ob[12], ob[13], ob[14] = slots[b, j, 0], sd, cd, dphi_d
+            # ------------------------------------------------ the neighbour block
+            for k in range(K):
+                q = NB0 + NBW * k
+                for f in range(NBW):
+                    ob[q + f] = 0.0
+            if K > 0 and not scan_on:
+                # exact: the K nearest of the leader (not under "acoustic") and the other followers
+                best = ps.best[b, j]
+                nb = 0
+                for m in range(-1 if mode == 0 else 0, n):
+                    if m == j:
+                        continue
+                    p = 0 if m < 0 else 6 + 6 * m
+                    dx, dy = y[b, p] - xj, y[b, p + 1] - yj
+                    d = np.sqrt(dx * dx + dy * dy)
+                    if d > max_range:
+                        continue
+                    if half_fov < math.pi and np.abs(np.arctan2(-sj * dx + cj * dy, cj * dx + sj * dy)) > half_fov:
+                        continue
+                    # insert (d, m) into the sorted list of the nb nearest so far (stable: ties keep index order)
+                    pos = nb
+                    while pos > 0 and best[pos - 1, 0] > d:
+                        if pos < K:
+                            best[pos, 0], best[pos, 1] = best[pos - 1, 0], best[pos - 1, 1]
+                        pos -= 1
+                    if pos < K:
+                        best[pos, 0], best[pos, 1] = d, m
+                        nb = min(nb + 1, K)
+                for k in range(nb):
+                    m = int(best[k, 1])
+                    p = 0 if m < 0 else 6 + 6 * m
+                    ck, sk = np.cos(y[b, p + 2]), np.sin(y[b, p + 2])
+                    vxk = ck * y[b, p + 3] - sk * y[b, p + 4]
+                    vyk = sk * y[b, p + 3] + ck * y[b, p + 4]
+                    _write_neighbour(ob, k, y[b, p] - xj, y[b, p + 1] - yj, vxk - vxj, vyk - vyj, cj, sj, m < 0)
+            elif K > 0:
+                if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
+                    for m in range(L):
+                        ps.pv_id[b, j, m] = ps.sc_id[b, j, m]
+                        ps.pv_p[b, j, m, 0], ps.pv_p[b, j, m, 1] = ps.sc_p[b, j, m, 0], ps.sc_p[b, j, m, 1]
+                    dt_scan = tb - ps.sc_t[b, j]
+                    for m in range(L):
+                        if m == 0:
+                            ok = sensed.leader_valid[b, j]
+                            meas = sensed.leader[b, j]
+                            vid = 0
+                        else:
+                            ok = sensed.nbr_valid[b, j, m - 1]
+                            meas = sensed.nbr[b, j, m - 1]
+                            vid = sensed.nbr_id[b, j, m - 1] + 1
+                        if not ok:
+                            ps.sc_id[b, j, m] = -1
+                            continue
+                        px, py = xj + cj * meas[3] - sj * meas[4], yj + sj * meas[3] + cj * meas[4]
+                        ps.sc_id[b, j, m] = vid
+                        ps.sc_p[b, j, m, 0], ps.sc_p[b, j, m, 1] = px, py
+                        ps.sc_r[b, j, m] = meas[0]
+                        ps.sc_v[b, j, m, 0] = ps.sc_v[b, j, m, 1] = 0.0
+                        ps.sc_vok[b, j, m] = False
+                        for mm in range(L):
+                            if ps.pv_id[b, j, mm] == vid and dt_scan > 0.0:
+                                ps.sc_v[b, j, m, 0] = (px - ps.pv_p[b, j, mm, 0]) / dt_scan
+                                ps.sc_v[b, j, m, 1] = (py - ps.pv_p[b, j, mm, 1]) / dt_scan
+                                ps.sc_vok[b, j, m] = True
+                    ps.sc_t[b, j] = tb
+                # the K nearest entries of the last scan by measured range (leader first on ties)
+                for k in range(K):
+                    pick = -1
+                    for m in range(L):
+                        if ps.sc_id[b, j, m] < 0:
+                            continue
+                        taken = False
+                        for kk in range(k):
+                            if int(ps.best[b, j, kk, 1]) == m:
+                                taken = True
+                        if not taken and (pick < 0 or ps.sc_r[b, j, m] < ps.sc_r[b, j, pick]):
+                            pick = m
+                    if pick < 0:
+                        break
+                    ps.best[b, j, k, 1] = pick
+                    vx = ps.sc_v[b, j, pick, 0]
+                    vy = ps.sc_v[b, j, pick, 1]
+                    known = ps.sc_vok[b, j, pick]
+                    _write_neighbour(ob, k, ps.sc_p[b, j, pick, 0] - xj, ps.sc_p[b, j, pick, 1] - yj,
+                                     vx - vxj if known else 0.0, vy - vyj if known else 0.0, cj, sj,
+                                     ps.sc_id[b, j, pick] == 0)  # fmt: skip
+            for q in range(ob.shape[0]):
+                ob[q] = min(max(ob[q], lo[q]), hi[q])
+
+
+_perceive_serial = kernel(_perceive)
+_perceive_parallel = parallel_kernel(renamed(_perceive, "_perceive_parallel"))
+
+MODE_CODES = {"ideal": 0, "scanner": 1, "acoustic": 2, "scanner+acoustic": 3}
+
+
+def perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov) -> None:
+    """:func:`_perceive` on the listed envs (int64 array); large batches on every numba thread (same result)."""
+    fn = _perceive_parallel if len(envs) >= PARALLEL_MIN_ENVS and get_num_threads() > 1 else _perceive_serial
+    fn(y, t, slots, a, finite, bool(reset), envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov)
+
+
+__all__ = ["LAYOUTS", "MAX_NEIGHBOURS", "LEADER_FIELDS", "NEIGHBOUR_FIELDS", "ObsLayout", "Perception",
+           "perception_buffers", "perceive", "MODE_CODES"]  # fmt: skip
