@@ -2,9 +2,10 @@
 
 ``AUVFormation-v0`` is one follower's view of the ParallelEnv: the same observation (layout 2 by
 default, :mod:`auvform_env.perceive`; ``obs_layout=1`` for the 15 floats of layout 1) and 3-float
-action. Each episode draws the scenario (``scenario="random"``, default) or one slot of a named scenario
-(``scenario="F1"``); the other followers are absent (its neighbour block holds at most the leader). A policy trained here drops into any follower of the ParallelEnv unchanged. The
-vector env's ``state()`` is the batched global state (:mod:`auvform_env.global_state`).
+action. Each episode draws the scenario (``scenario="random"``, default) or one slot of a named
+scenario (``scenario="F1"``); the other followers are absent (its neighbour block holds at most the
+leader). A policy trained here drops into any follower of the ParallelEnv unchanged. The vector
+env's ``state()`` is the batched global state (:mod:`auvform_env.global_state`).
 
 Options: those of :class:`auvform_env.batch.EnvConfig`.
 """
