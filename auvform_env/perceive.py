@@ -56,7 +56,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import get_num_threads, inlined, kernel, parallel_kernel, prange, renamed
+from ._jit import get_num_threads, inlined, jitable, kernel, parallel_kernel, prange, renamed
 from .dynamics import jit_wrap_angle
 from .formation import formation_error_cs, slot
 from .observe import OBS_DIM as OBS_DIM_V1
@@ -166,8 +166,10 @@ def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader):
     ob[q + 5] = 1.0
 
 
-def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov):
-    """Layout 2 for the envs in ``envs`` after the world step (or a reset) and the sensors' step.
+@jitable
+def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range,
+                   half_fov):  # fmt: skip
+    """Layout 2 for the envs envs[i0:i1] after the world step (or a reset) and the sensors' step.
 
     mode: 0 ideal, 1 scanner, 2 acoustic, 3 scanner + acoustic. ``obs_v1`` is layout 1 of the same state
     (:func:`auvform_env.observe.observe`), copied under ideal sensing so that both layouts agree bit for bit.
@@ -178,7 +180,7 @@ def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo,
     n = slots.shape[1]
     K = (ps.obs.shape[2] - NB0) // NBW
     L = K + 1
-    for i in prange(envs.shape[0]):
+    for i in range(i0, i1):
         b = envs[i]
         tb = t[b]
         if reset:
@@ -345,6 +347,20 @@ def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo,
                 ob[q] = min(max(ob[q], lo[q]), hi[q])
 
 
+def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov, n_chunks):
+    """:func:`_perceive_envs` over ``envs`` in ``n_chunks`` contiguous chunks, one compiled call per chunk.
+
+    The body is a function of its own because numba's parfor pass drops writes to arrays reached through a
+    NamedTuple inside a ``prange`` body (numba issues #5872, #7135, #10338: ``ps.lead[b, j, 0] = x`` had no effect,
+    so under sensing no leader estimate or scan was ever held in batches of >= 64 envs on several threads); a
+    call is opaque to that pass, as in :mod:`auvform_env.sensing` and :mod:`auvform_env.world`.
+    """
+    n_envs = envs.shape[0]
+    for c in prange(n_chunks):
+        _perceive_envs(c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks, y, t, slots, a, finite, reset, envs, mode,
+                       sensed, ps, obs_v1, lo, hi, max_range, half_fov)  # fmt: skip
+
+
 _perceive_serial = kernel(_perceive)
 _perceive_parallel = parallel_kernel(renamed(_perceive, "_perceive_parallel"))
 
@@ -353,8 +369,9 @@ MODE_CODES = {"ideal": 0, "scanner": 1, "acoustic": 2, "scanner+acoustic": 3}
 
 def perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov) -> None:
     """:func:`_perceive` on the listed envs (int64 array); large batches on every numba thread (same result)."""
-    fn = _perceive_parallel if len(envs) >= PARALLEL_MIN_ENVS and get_num_threads() > 1 else _perceive_serial
-    fn(y, t, slots, a, finite, bool(reset), envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov)
+    threads = get_num_threads() if len(envs) >= PARALLEL_MIN_ENVS else 1
+    fn = _perceive_parallel if threads > 1 else _perceive_serial
+    fn(y, t, slots, a, finite, bool(reset), envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov, threads)
 
 
 __all__ = ["LAYOUTS", "MAX_NEIGHBOURS", "LEADER_FIELDS", "NEIGHBOUR_FIELDS", "ObsLayout", "Perception",
