@@ -43,9 +43,11 @@ earth-frame estimates are re-expressed in its current frame at every step. Nothi
 leader: that is the controller's estimator (:mod:`baselines.brains`), so analytic and learned followers get
 the same information. Rewards, ends and scores use the true state (:mod:`auvform_env.outcome`).
 
-Cost: O(N (N + K)) per env and step for ideal neighbours (N = 64: ~4,500 distance and selection steps per
-env and step, ~0.5 the cost of integrating them); O(N K^2) with the scanner, whose O(N^2) scan runs at its
-rate in :mod:`auvform_env.sensing`.
+Cost: exact neighbours (ideal, acoustic) take N + 1 squared distances and one selection pass per follower,
+O(N^2 + N K) per env and step: at B = 1024 on one thread (``benchmarks/bench_perception.py``) ~0.7 ms per step
+at N = 5 (layout 1's kernel 0.3 ms) and ~25 ms at N = 64, about the world integration's cost there. With the
+scanner the block is O(N K^2) per env (~7 ms at N = 64); its O(N^2) scan runs at the scan rate in
+:mod:`auvform_env.sensing`.
 """
 
 from __future__ import annotations
@@ -141,7 +143,9 @@ class Perception(NamedTuple):
     sc_t: np.ndarray  # (B, N) time of the last scan (s)
     pv_id: np.ndarray  # (B, N, L) the scan before: ids
     pv_p: np.ndarray  # (B, N, L, 2) and positions
-    best: np.ndarray  # (B, N, K + 1, 2) scratch: (range, index) of the K nearest so far
+    best: np.ndarray  # (B, N, K + 1, 2) scratch: (squared distance or range, index) of the K nearest so far
+    veh: np.ndarray  # (B, 4, N + 1) scratch: earth-frame x, y, vx, vy of every vehicle (leader first)
+    d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand
 
 
 def perception_buffers(B: int, N: int, K: int) -> Perception:
@@ -151,7 +155,7 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
     return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N), z(B, N),
                       np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
                       z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
-                      z(B, N, K + 1, 2))  # fmt: skip
+                      z(B, N, K + 1, 2), z(B, 4, N + 1), z(B, N + 1))  # fmt: skip
 
 
 @inlined
@@ -195,6 +199,15 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                     ps.pv_id[b, j, m] = -1
         if not finite[b]:
             continue
+        exact_nb = K > 0 and not scan_on
+        if exact_nb:  # every vehicle's position and earth-frame velocity once, not once per pair
+            veh = ps.veh[b]
+            for m in range(n + 1):
+                p = 6 * m
+                cm, sm = np.cos(y[b, p + 2]), np.sin(y[b, p + 2])
+                veh[0, m], veh[1, m] = y[b, p], y[b, p + 1]
+                veh[2, m] = cm * y[b, p + 3] - sm * y[b, p + 4]
+                veh[3, m] = sm * y[b, p + 3] + cm * y[b, p + 4]
         for j in range(n):
             o = 6 + 6 * j
             xj, yj, pj, uj, vj = y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4]
@@ -262,36 +275,43 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                 q = NB0 + NBW * k
                 for f in range(NBW):
                     ob[q + f] = 0.0
-            if K > 0 and not scan_on:
-                # exact: the K nearest of the leader (not under "acoustic") and the other followers
+            if exact_nb:
+                # exact: the K nearest of the leader (not under "acoustic") and the other followers, by squared
+                # distance (the same order as the distance, without a square root per pair); vehicle m = 0 is the
+                # leader, m = 1 + k follower k
+                veh = ps.veh[b]
+                d2 = ps.d2[b]
+                m0 = 0 if mode == 0 else 1
+                for m in range(m0, n + 1):  # no branch: a loop the compiler vectorises
+                    dx, dy = veh[0, m] - xj, veh[1, m] - yj
+                    d2[m] = dx * dx + dy * dy
+                d2[j + 1] = np.inf  # not itself
+                r2 = max_range * max_range
                 best = ps.best[b, j]
                 nb = 0
-                for m in range(-1 if mode == 0 else 0, n):
-                    if m == j:
+                worst = np.inf  # the K-th nearest so far, once there are K (a local: no store-to-load chain)
+                for m in range(m0, n + 1):
+                    d = d2[m]
+                    if d > r2 or d >= worst:  # beyond range, or no nearer than the K-th (which keeps it on a tie)
                         continue
-                    p = 0 if m < 0 else 6 + 6 * m
-                    dx, dy = y[b, p] - xj, y[b, p + 1] - yj
-                    d = np.sqrt(dx * dx + dy * dy)
-                    if d > max_range:
-                        continue
-                    if half_fov < math.pi and np.abs(np.arctan2(-sj * dx + cj * dy, cj * dx + sj * dy)) > half_fov:
-                        continue
+                    if half_fov < math.pi:
+                        dx, dy = veh[0, m] - xj, veh[1, m] - yj
+                        if np.abs(np.arctan2(-sj * dx + cj * dy, cj * dx + sj * dy)) > half_fov:
+                            continue
                     # insert (d, m) into the sorted list of the nb nearest so far (stable: ties keep index order)
                     pos = nb
                     while pos > 0 and best[pos - 1, 0] > d:
                         if pos < K:
                             best[pos, 0], best[pos, 1] = best[pos - 1, 0], best[pos - 1, 1]
                         pos -= 1
-                    if pos < K:
-                        best[pos, 0], best[pos, 1] = d, m
-                        nb = min(nb + 1, K)
+                    best[pos, 0], best[pos, 1] = d, m
+                    nb = min(nb + 1, K)
+                    if nb == K:
+                        worst = best[K - 1, 0]
                 for k in range(nb):
                     m = int(best[k, 1])
-                    p = 0 if m < 0 else 6 + 6 * m
-                    ck, sk = np.cos(y[b, p + 2]), np.sin(y[b, p + 2])
-                    vxk = ck * y[b, p + 3] - sk * y[b, p + 4]
-                    vyk = sk * y[b, p + 3] + ck * y[b, p + 4]
-                    _write_neighbour(ob, k, y[b, p] - xj, y[b, p + 1] - yj, vxk - vxj, vyk - vyj, cj, sj, m < 0)
+                    _write_neighbour(ob, k, veh[0, m] - xj, veh[1, m] - yj, veh[2, m] - vxj, veh[3, m] - vyj, cj, sj,
+                                     m == 0)  # fmt: skip
             elif K > 0:
                 if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
                     for m in range(L):

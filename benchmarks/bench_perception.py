@@ -1,0 +1,172 @@
+"""Throughput of observation layout 2 and the sensing models, against layout 1 and VMAS, in one run.
+
+Prints:
+
+(a) env-steps/s and agent-steps/s at B = 1024 envs, N = 5 followers (``FormationBatch``, random scenario family,
+    uniform random actions, ended envs reset in place, as ``bench_envs.py``) for layout 1 under ideal sensing
+    (the 15-float observation of release 0.1), layout 2 ideal with K = 3 neighbours, layout 2 under
+    ``scanner+acoustic`` with K = 3, and VMAS ``simple_spread`` with 6 agents at B = 1024 (CPU, torch on one
+    thread, as ``bench_envs.py``); the ratios per round (median [min-max]) against layout 1 ideal and against VMAS.
+    Targets: sensed / ideal >= 0.70, ours / VMAS >= 3.
+(b) K = 3 at N in (5, 16, 64): the cost of the O(N^2) neighbour selection and scan, the same three sides.
+(c) where a sensed step's time goes, per kernel (ms per step, the batch's calls timed one by one): the world
+    integration, layout 1 (``observe``), the sensors (noise refill and ``step_sensing``), layout 2
+    (``perceive``), rewards and ends (``outcome``), the rest (action checks, info copies, resets). It runs
+    ``--profile-steps`` (>= 330) steps, so that the scanner's noise blocks are refilled at least twice (every 15
+    scans, 150 steps at 5 Hz): at large N the windows of (b) hold fewer steps than that and so leave the refill
+    (3 N^2 normals per env and scan) out of the sensed rate; (c) shows its amortised share.
+
+Each comparison is ``--rounds`` rounds after warm-up; in a round each side runs a fixed number of steps (calibrated
+once to about ``--seconds``), the sides in turn, so a varying machine load hits every side of a round alike.
+numba uses ``NUMBA_NUM_THREADS`` threads (batches of >= 64 envs run on all of them); run it with 1 and 2.
+
+Usage: ``NUMBA_NUM_THREADS=2 python benchmarks/bench_perception.py [--seconds 0.5] [--rounds 7] [--envs 1024]``
+(needs the ``bench`` extra for VMAS: ``pip install vmas``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.join(HERE, ".."))
+sys.path.insert(0, HERE)
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+from bench_envs import compare, fmt, ours_batch, vmas_batch  # noqa: E402
+
+import auvform_env.batch as batch_mod  # noqa: E402
+import auvform_env.sensing as sensing_mod  # noqa: E402
+from auvform_env._jit import get_num_threads  # noqa: E402
+
+SIDES = (
+    ("layout 1, ideal", {"obs_layout": 1}),
+    ("layout 2, ideal, K=3", {"obs_layout": 2, "n_neighbours": 3}),
+    ("layout 2, scanner+acoustic, K=3", {"obs_layout": 2, "n_neighbours": 3, "sensing": "scanner+acoustic"}),
+)
+SENSED = 2  # index of the sensed side in SIDES
+VMAS_AGENTS = 6
+
+
+def ratio_text(cmp, i, j):
+    med, lo, hi = cmp.ratio(i, j)
+    return f"{med:.2f}x [{lo:.2f}-{hi:.2f}]"
+
+
+def table_a(B, N, sec, rep):
+    builders = [lambda o=o: ours_batch(B, N, **o) for _, o in SIDES] + [lambda: vmas_batch(B, VMAS_AGENTS)]
+    cmp = compare(builders, sec, rep)
+    w = (34, 13, 15, 24, 22)
+    line = "  ".join(f"{{:<{x}}}" for x in w)
+    print(f"(a) B = {B}, N = {N} followers (VMAS: {VMAS_AGENTS} agents); median rates, per-round ratios median "
+          "[min-max]")
+    print(line.format("side", "env-steps/s", "agent-steps/s", "vs layout 1 ideal", "vs VMAS"))
+    print(line.format(*("-" * x for x in w)))
+    for i, (name, _) in enumerate(SIDES):
+        print(line.format(name, fmt(cmp[i] / N), fmt(cmp[i]), ratio_text(cmp, i, 0), ratio_text(cmp, i, len(SIDES))))
+    v = len(SIDES)
+    print(line.format(f"VMAS simple_spread N={VMAS_AGENTS}", fmt(cmp[v] / VMAS_AGENTS), fmt(cmp[v]), "", ""))
+    sensed_ideal = cmp.ratio(SENSED, 0)[0]
+    sensed_l2 = cmp.ratio(SENSED, 1)[0]
+    vs_vmas = [cmp.ratio(i, v)[0] for i in range(len(SIDES))]
+    print(f"targets: sensed / layout 1 ideal {sensed_ideal:.2f} {'>=' if sensed_ideal >= 0.7 else '<'} 0.70 "
+          f"(sensed / layout 2 ideal {sensed_l2:.2f}); ours / VMAS "
+          + ", ".join(f"{r:.1f}x" for r in vs_vmas) + f" {'>=' if min(vs_vmas) >= 3 else '<'} 3x")  # fmt: skip
+
+
+def table_b(B, Ns, sec, rep):
+    print()
+    print(f"(b) K = 3 against the number of followers, B = {B}: env-steps/s (agent-steps/s), ratio to layout 1 ideal")
+    w = (6,) + (30,) * len(SIDES)
+    line = "  ".join(f"{{:<{x}}}" for x in w)
+    print(line.format("N", *(name for name, _ in SIDES)))
+    print(line.format(*("-" * x for x in w)))
+    for N in Ns:
+        cmp = compare([lambda o=o, N=N: ours_batch(B, N, **o) for _, o in SIDES], sec, rep)
+        cells = [f"{fmt(cmp[i] / N)} ({fmt(cmp[i])}) {cmp.ratio(i, 0)[0]:.2f}x" for i in range(len(SIDES))]
+        print(line.format(str(N), *cells))
+    print("(the sensed windows at large N hold fewer than the 150 steps between noise refills: see (c) for its share)")
+
+
+class Timed:
+    """Wraps a module-level function, accumulating its wall time (s) and call count."""
+
+    def __init__(self, module, name):
+        self.module, self.name, self.fn = module, name, getattr(module, name)
+        self.total = 0.0
+        setattr(module, name, self)
+
+    def __call__(self, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = self.fn(*args, **kwargs)
+        self.total += time.perf_counter() - t0
+        return out
+
+    def restore(self):
+        setattr(self.module, self.name, self.fn)
+
+
+def profile(B, N, steps):
+    """Per-kernel time of a sensed step (ms per step), each kernel's calls timed inside one run of ``steps``."""
+    step, _ = ours_batch(B, N, **SIDES[SENSED][1])
+    names = [(batch_mod, "advance"), (batch_mod, "advance_parallel"), (batch_mod, "observe"),
+             (sensing_mod, "refill_noise"), (sensing_mod, "step_sensing"), (batch_mod, "perceive"),
+             (batch_mod, "outcome")]  # fmt: skip
+    timers = [Timed(m, n) for m, n in names]
+    try:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        total = time.perf_counter() - t0
+    finally:
+        for tm in timers:
+            tm.restore()
+    parts = {"world (advance)": timers[0].total + timers[1].total, "layout 1 (observe)": timers[2].total,
+             "noise refill (draws)": timers[3].total, "step_sensing": timers[4].total,
+             "layout 2 (perceive)": timers[5].total, "outcome": timers[6].total}  # fmt: skip
+    parts["rest (checks, info, resets)"] = total - sum(parts.values())
+    ms = 1e3 / steps
+    print(f"    N = {N}: {total * ms:.2f} ms per step = " + ", ".join(
+        f"{k} {v * ms:.2f} ({100 * v / total:.0f} %)" for k, v in parts.items()))  # fmt: skip
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seconds", type=float, default=0.5, help="one side's timed window in a round (s)")
+    p.add_argument("--rounds", type=int, default=7, help="rounds per comparison (median and range reported)")
+    p.add_argument("--envs", type=int, default=1024, help="batch size B")
+    p.add_argument("--followers", type=int, default=5, help="N of table (a)")
+    p.add_argument("--scaling", default="5,16,64", help="N of table (b), comma separated ('' to skip)")
+    p.add_argument("--profile-steps", type=int, default=330, help="steps of the per-kernel profile (>= 330; 0 skips)")
+    args = p.parse_args(argv)
+    if not (args.seconds > 0 and args.rounds >= 1 and args.envs >= 1 and args.followers >= 1):
+        p.error("--seconds must be > 0, --rounds, --envs and --followers >= 1")
+    Ns = [int(x) for x in args.scaling.split(",") if x.strip()]
+    import vmas
+
+    print(f"python {platform.python_version()}, numpy {np.__version__}, torch {torch.__version__} "
+          f"({torch.get_num_threads()} thread), vmas {getattr(vmas, '__version__', '?')}, numba threads "
+          f"{get_num_threads()}, {os.cpu_count()} cores; {args.rounds} interleaved rounds of ~{args.seconds:g} s per "
+          "side")  # fmt: skip
+    table_a(args.envs, args.followers, args.seconds, args.rounds)
+    if Ns:
+        table_b(args.envs, Ns, args.seconds, args.rounds)
+    if args.profile_steps:
+        print()
+        print(f"(c) where a sensed step goes ({SIDES[SENSED][0]}, B = {args.envs}, {args.profile_steps} steps)")
+        for N in sorted({args.followers, *Ns}):
+            profile(args.envs, N, max(args.profile_steps, 330))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
