@@ -45,8 +45,9 @@ the same information. Rewards, ends and scores use the true state (:mod:`auvform
 
 Cost: exact neighbours (ideal, acoustic) take N + 1 squared distances and one selection pass per follower,
 O(N^2 + N K) per env and step: at B = 1024 on one thread (``benchmarks/bench_perception.py``) ~0.7 ms per step
-at N = 5 (layout 1's kernel 0.3 ms) and ~25 ms at N = 64, about the world integration's cost there. With the
-scanner the block is O(N K^2) per env (~7 ms at N = 64); its O(N^2) scan runs at the scan rate in
+at N = 5 (layout 1's kernel 0.3 ms) and ~22 ms at N = 64, about the world integration's cost there. With the
+scanner the entries of a scan are ordered once per scan (O(N K^2) per env) and re-expressed every step (O(N K));
+the whole kernel takes ~0.4 ms at N = 5 and ~5.5 ms at N = 64; the O(N^2) scan itself runs at the scan rate in
 :mod:`auvform_env.sensing`.
 """
 
@@ -131,6 +132,7 @@ class Perception(NamedTuple):
 
     obs: np.ndarray  # (B, N, 19 + 6K) float32: the layout of the module docstring
     lead: np.ndarray  # (B, N, 6) leader estimate, earth frame: x, y, phi (m, rad), u, v, r (m/s, rad/s)
+    lead_cs: np.ndarray  # (B, N, 2) cos, sin of its phi
     pose_t: np.ndarray  # (B, N) time of the pose estimate (s)
     vel_t: np.ndarray  # (B, N) time of the velocity estimate (s)
     pose_ok: np.ndarray  # (B, N) bool
@@ -143,7 +145,8 @@ class Perception(NamedTuple):
     sc_t: np.ndarray  # (B, N) time of the last scan (s)
     pv_id: np.ndarray  # (B, N, L) the scan before: ids
     pv_p: np.ndarray  # (B, N, L, 2) and positions
-    best: np.ndarray  # (B, N, K + 1, 2) scratch: (squared distance or range, index) of the K nearest so far
+    best: np.ndarray  # (B, N, K + 1, 2) exact neighbours: scratch (squared distance, vehicle) of the K nearest so
+    #                   far; scanner: [k, 1] the k-th nearest entry of the last scan, [K, 0] how many (held)
     veh: np.ndarray  # (B, 4, N + 1) scratch: earth-frame x, y, vx, vy of every vehicle (leader first)
     d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand
 
@@ -152,7 +155,7 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
     L = K + 1
     z = lambda *s: np.zeros(s)  # noqa: E731
     ids = lambda: np.full((B, N, L), -1, dtype=np.int64)  # noqa: E731
-    return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N), z(B, N),
+    return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N, 2), z(B, N), z(B, N),
                       np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
                       z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
                       z(B, N, K + 1, 2), z(B, 4, N + 1), z(B, N + 1))  # fmt: skip
@@ -192,6 +195,7 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                 ps.pose_ok[b, j] = False
                 ps.vel_ok[b, j] = False
                 ps.sc_t[b, j] = -math.inf
+                ps.best[b, j, K, 0] = 0.0  # no scan entries held
                 for q in range(6):
                     ps.lead[b, j, q] = 0.0
                 for m in range(L):
@@ -227,13 +231,15 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                     ps.lead[b, j, 0] = xj + cj * xr - sj * yr
                     ps.lead[b, j, 1] = yj + sj * xr + cj * yr
                     ps.lead[b, j, 2] = jit_wrap_angle(pj + sensed.leader[b, j, 2])
+                    ps.lead_cs[b, j, 0], ps.lead_cs[b, j, 1] = np.cos(ps.lead[b, j, 2]), np.sin(ps.lead[b, j, 2])
                     ps.pose_t[b, j] = tb
                     ps.pose_ok[b, j] = True
                 if ac_on and sensed.have_msg[b, j]:
-                    if not scan_on:
+                    if not scan_on and (not ps.pose_ok[b, j] or ps.pose_t[b, j] != sensed.msg_sent_t[b, j]):
                         ps.lead[b, j, 0] = sensed.msg[b, j, 0]
                         ps.lead[b, j, 1] = sensed.msg[b, j, 1]
                         ps.lead[b, j, 2] = sensed.msg[b, j, 2]
+                        ps.lead_cs[b, j, 0], ps.lead_cs[b, j, 1] = np.cos(ps.lead[b, j, 2]), np.sin(ps.lead[b, j, 2])
                         ps.pose_t[b, j] = sensed.msg_sent_t[b, j]
                         ps.pose_ok[b, j] = True
                     ps.lead[b, j, 3] = sensed.msg[b, j, 3]
@@ -248,7 +254,7 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                 cd, sd = np.cos(phi_d), np.sin(phi_d)
                 if ps.pose_ok[b, j]:
                     xl, yl, pl = ps.lead[b, j, 0], ps.lead[b, j, 1], ps.lead[b, j, 2]
-                    cphi, sphi = np.cos(pl), np.sin(pl)
+                    cphi, sphi = ps.lead_cs[b, j, 0], ps.lead_cs[b, j, 1]  # set with the estimate, not every step
                     ex, ey, ephi = formation_error_cs(xl, yl, xj, yj, pj, cd * cphi - sd * sphi, sd * cphi + cd * sphi,
                                                       cj, sj, pl, slots[b, j, 0], a)  # fmt: skip
                     ob[0], ob[1], ob[2] = ex, ey, ephi
@@ -342,21 +348,27 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                                 ps.sc_v[b, j, m, 1] = (py - ps.pv_p[b, j, mm, 1]) / dt_scan
                                 ps.sc_vok[b, j, m] = True
                     ps.sc_t[b, j] = tb
-                # the K nearest entries of the last scan by measured range (leader first on ties)
-                for k in range(K):
-                    pick = -1
-                    for m in range(L):
-                        if ps.sc_id[b, j, m] < 0:
-                            continue
-                        taken = False
-                        for kk in range(k):
-                            if int(ps.best[b, j, kk, 1]) == m:
-                                taken = True
-                        if not taken and (pick < 0 or ps.sc_r[b, j, m] < ps.sc_r[b, j, pick]):
-                            pick = m
-                    if pick < 0:
-                        break
-                    ps.best[b, j, k, 1] = pick
+                    # the K nearest entries by measured range (leader first on ties), once per scan: best[k, 1]
+                    # holds entry k's index, best[K, 0] how many there are
+                    count = 0
+                    for k in range(K):
+                        pick = -1
+                        for m in range(L):
+                            if ps.sc_id[b, j, m] < 0:
+                                continue
+                            taken = False
+                            for kk in range(k):
+                                if int(ps.best[b, j, kk, 1]) == m:
+                                    taken = True
+                            if not taken and (pick < 0 or ps.sc_r[b, j, m] < ps.sc_r[b, j, pick]):
+                                pick = m
+                        if pick < 0:
+                            break
+                        ps.best[b, j, k, 1] = pick
+                        count += 1
+                    ps.best[b, j, K, 0] = count
+                for k in range(int(ps.best[b, j, K, 0])):  # the held entries, in the follower's current frame
+                    pick = int(ps.best[b, j, k, 1])
                     vx = ps.sc_v[b, j, pick, 0]
                     vy = ps.sc_v[b, j, pick, 1]
                     known = ps.sc_vok[b, j, pick]

@@ -19,6 +19,11 @@ Prints:
 Each comparison is ``--rounds`` rounds after warm-up; in a round each side runs a fixed number of steps (calibrated
 once to about ``--seconds``), the sides in turn, so a varying machine load hits every side of a round alike.
 numba uses ``NUMBA_NUM_THREADS`` threads (batches of >= 64 envs run on all of them); run it with 1 and 2.
+On a machine whose cores are busy, numba's OpenMP threads spin after every parallel region (libgomp's
+default): each region then waits for a time slice (~7 ms per region here under load average 3 on 2 cores, 4
+regions per sensed step against 2 for layout 1), and the spinning threads also starve the VMAS side, which runs
+in the same process. ``OMP_WAIT_POLICY=passive`` (set before numba starts its threads) removes both effects;
+the header prints the policy in effect.
 
 Usage: ``NUMBA_NUM_THREADS=2 python benchmarks/bench_perception.py [--seconds 0.5] [--rounds 7] [--envs 1024]``
 (needs the ``bench`` extra for VMAS: ``pip install vmas``).
@@ -155,8 +160,8 @@ def main(argv=None):
 
     print(f"python {platform.python_version()}, numpy {np.__version__}, torch {torch.__version__} "
           f"({torch.get_num_threads()} thread), vmas {getattr(vmas, '__version__', '?')}, numba threads "
-          f"{get_num_threads()}, {os.cpu_count()} cores; {args.rounds} interleaved rounds of ~{args.seconds:g} s per "
-          "side")  # fmt: skip
+          f"{get_num_threads()} (OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}), {os.cpu_count()} "
+          f"cores; {args.rounds} interleaved rounds of ~{args.seconds:g} s per side")  # fmt: skip
     table_a(args.envs, args.followers, args.seconds, args.rounds)
     if Ns:
         table_b(args.envs, Ns, args.seconds, args.rounds)
