@@ -15,6 +15,7 @@ import auvform_env
 from auvform_env.batch import FormationBatch
 from auvform_env.config import EnvConfig
 from auvform_env.gym_env import AUVFormationEnv, AUVFormationVectorEnv
+from auvform_env.perceive import ObsLayout
 from auvform_env.scenarios import SCENARIOS
 
 
@@ -276,7 +277,7 @@ def test_step_after_episode_end_raises_runtime_error():
 
 
 # ---------------------------------------------------------------------------- property test
-_SPACE = gym.spaces.Box(auvform_env.batch.OBS_LOW, auvform_env.batch.OBS_HIGH, dtype=np.float32)
+_SPACE = ObsLayout().space()  # the default layout 2, K = 3
 
 
 @st.composite

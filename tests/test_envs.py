@@ -68,7 +68,9 @@ def test_parallel_env_state_and_spaces():
     for a in env.agents:
         assert env.observation_space(a).contains(obs[a])
         assert env.observation_space(a) is env.observation_space(a)
-    assert env.state().shape == (6 + 6 * 5,)
+    assert env.observation_space("follower_0").shape == (19 + 6 * 3,)  # layout 2, three neighbours
+    assert env.state().shape == (12 + 11 * 5,) and env.state_space.contains(env.state())
+    assert np.array_equal(env.state()[1:7], env.batch.y[0, :6].astype(np.float32))
 
 
 def test_gym_check_env_default():
@@ -105,9 +107,10 @@ def test_gym_make_vec_entry_point():
     assert isinstance(venv, AUVFormationVectorEnv)
     assert venv.num_envs == 4
     obs, _ = venv.reset(seed=0)
-    assert obs.shape == (4, 15) and venv.observation_space.contains(obs)
+    assert obs.shape == (4, 37) and venv.observation_space.contains(obs)
     obs, r, term, trunc, info = venv.step(venv.action_space.sample())
-    assert obs.shape == (4, 15) and r.shape == (4,) and term.shape == trunc.shape == (4,)
+    assert obs.shape == (4, 37) and r.shape == (4,) and term.shape == trunc.shape == (4,)
+    assert venv.state().shape == (4, 12 + 11) and venv.single_state_space.contains(venv.state()[0])
     venv.close()
 
 

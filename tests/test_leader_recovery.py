@@ -42,7 +42,7 @@ def test_env_leader_recovers_by_default():
     obs = b.reset(seed=0)
     brain = LyapunovFollower("three-input", config=cfg)
     while True:
-        obs, _, te, tr, _ = b.step(brain.act(obs.reshape(-1, 15)).reshape(1, -1, 3))
+        obs, _, te, tr, _ = b.step(brain.act(obs.reshape(-1, b.layout.dim)).reshape(1, -1, 3))
         if te[0] or tr[0]:
             break
     assert b.y[0, 3] > 0.9  # leader surging forward at the end
