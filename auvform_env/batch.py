@@ -214,7 +214,8 @@ class FormationBatch:
             self.limits = limits_rec(s0.limits)
             c = self.config
             self.reward_rec = RewardRec(c.c_phi, c.c_u, self.gains.w_phi, c.lost_bound, c.safety_radius,
-                                        tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]))  # fmt: skip
+                                        tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]), c.on_collision == "terminate",
+                                        c.near_miss_radius, c.near_miss_cost)  # fmt: skip
         observe(self.y, self.t, self.world, self.gains.a, self.seen, idx)
         self._perceive(idx, True)
 
@@ -247,13 +248,14 @@ class FormationBatch:
         observe(self.y, self.t, self.world, self.gains.a, self.seen)
         self._perceive(self._all, False)
         out = outcome_buffers(B, N)
-        outcome(self.errors, a, self.pos_err, self.min_sep, self._ok, self.seen.finite, self.steps, self.max_steps,
-                self.reward_rec, out, self.done)  # fmt: skip
+        outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,
+                self.max_steps, self.reward_rec, out, self.done)  # fmt: skip
         info = {
             "reward_position": out.r_pos, "reward_heading": out.r_phi, "reward_action": out.r_act, "U2": out.u2,
             "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),
             "action_clipped": clipped, "numerical_error": out.numerical, "formation_lost": out.lost,
-            "collision": out.collision, "position_error": self.pos_err.copy(), "min_separation": self.min_sep.copy(),
+            "collision": out.collision, "position_error": self.pos_err.copy(),
+            "min_separation": self.seen.nearest.copy(), "cost": out.cost,
             "t": self.t.copy(),
         }  # fmt: skip
         return self.obs.copy(), out.reward, out.terminated, out.truncated, info

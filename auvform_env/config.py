@@ -15,6 +15,7 @@ from .scenarios import SCENARIOS, Scenario
 from .sensing import MODES, SensingSpec
 
 ACTION_MODES = ("velocity", "force")
+ON_COLLISION = ("terminate", "continue")
 
 
 def resolve_scenario_option(spec):
@@ -53,6 +54,11 @@ class EnvConfig:
     c_phi, c_u: reward weights of e_phi^2 and |action|^2.
     lost_bound: formation lost when a follower's |e_xy| exceeds it (m).
     safety_radius: collision when two vehicles' reference points come closer (m).
+    on_collision: ``"terminate"`` (default: a collision ends the episode) or ``"continue"`` (it is only
+        costed, ``info["cost"]``, so constrained-RL methods can learn from it).
+    near_miss_radius, near_miss_cost: the cost's near-miss ramp (:mod:`auvform_env.outcome`): from
+        near_miss_cost at safety_radius down to 0 at near_miss_radius (m); near_miss_cost=0, or a
+        near_miss_radius not above safety_radius, disables it.
     duration: episode length (s); None keeps the scenario's.
     random: the RandomSpec of the random family. rmap: the leader's Eq. 10 map.
     leader_recovery: stop-and-turn heading recovery of the leader when |e3| nears pi/2 (on by
@@ -77,6 +83,9 @@ class EnvConfig:
     c_u: float = 0.01
     lost_bound: float = 20.0
     safety_radius: float = 0.3
+    on_collision: str = "terminate"
+    near_miss_radius: float = 1.0
+    near_miss_cost: float = 0.1
     duration: float | None = None
     random: RandomSpec = field(default_factory=RandomSpec)
     rmap: str = "robust"
@@ -109,6 +118,9 @@ class EnvConfig:
         V.number(self, "c_u", lo=0.0, hi=1e6)
         V.number(self, "lost_bound", lo=0.0, hi=1e6, unit="m")
         V.number(self, "safety_radius", lo=0.0, hi=1e3, unit="m")
+        V.choice(self, "on_collision", ON_COLLISION, what=list(ON_COLLISION))
+        V.number(self, "near_miss_radius", lo=0.0, hi=1e3, unit="m")
+        V.number(self, "near_miss_cost", lo=0.0, hi=1.0)
         V.vector(self, "action_scale", 3, lo=0.0, lo_open=True, hi=1e6, allow_none=True)
         V.number(self, "duration", lo=0.0, lo_open=True, hi=1e6, unit="s", allow_none=True)
         V.flag(self, "leader_recovery")
@@ -126,6 +138,9 @@ class EnvConfig:
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):
             raise ValueError(f"random must be a RandomSpec or a dict of its fields, got {type(self.random).__name__}")
+        if self.scenario == "random" and self.random.min_slot_gap <= self.safety_radius:
+            raise ValueError(f"random.min_slot_gap ({self.random.min_slot_gap:g} m) must exceed safety_radius "
+                             f"({self.safety_radius:g} m): slots closer than that are collisions by design")
 
     @classmethod
     def from_options(cls, **options) -> EnvConfig:

@@ -24,7 +24,8 @@ from .config import EnvConfig
 from .global_state import state_space
 from .rendering_env import RenderMixin
 
-_INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped")
+_INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped", "cost",
+              "min_separation")
 _ENV_INFO_KEYS = ("U1_leader", "numerical_error", "formation_lost", "collision", "t")
 
 

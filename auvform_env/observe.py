@@ -59,12 +59,13 @@ class Observed(NamedTuple):
     pos_err: np.ndarray  # (B, N): |e_xy| (m)
     min_sep: np.ndarray  # (B,): closest approach of any two vehicles (m)
     finite: np.ndarray  # (B,) bool: the state was finite (else obs[b] is left as it was)
+    nearest: np.ndarray  # (B, N): distance from each follower to its nearest other vehicle, leader included (m)
 
 
 def observed_buffers(num_envs: int, n: int) -> Observed:
     B, N = num_envs, n
     return Observed(np.zeros((B, N, OBS_DIM), dtype=np.float32), np.zeros((B, N, 3)), np.zeros((B, N)),
-                    np.zeros(B), np.ones(B, dtype=bool))  # fmt: skip
+                    np.zeros(B), np.ones(B, dtype=bool), np.zeros((B, N)))  # fmt: skip
 
 
 def _observe(y, t, world, a, lo, hi, out, envs):
@@ -75,7 +76,7 @@ def _observe(y, t, world, a, lo, hi, out, envs):
     observation is then left as it was, so an observation never holds NaN).
     """
     slots = world.slots
-    obs, errors, pos_err, min_sep, finite = out.obs, out.errors, out.pos_err, out.min_sep, out.finite
+    obs, errors, pos_err, min_sep, finite, near = out.obs, out.errors, out.pos_err, out.min_sep, out.finite, out.nearest
     n = slots.shape[1]
     for i in prange(envs.shape[0]):
         b = envs[i]
@@ -88,6 +89,8 @@ def _observe(y, t, world, a, lo, hi, out, envs):
             ok &= np.isfinite(y[b, o + 3]) & np.isfinite(y[b, o + 4]) & np.isfinite(y[b, o + 5])
         if ok:
             cphi, sphi = np.cos(phi), np.sin(phi)
+            for j in range(n):
+                near[b, j] = (y[b, 6 + 6 * j] - x) ** 2 + (y[b, 7 + 6 * j] - yl) ** 2
             for j in range(n):
                 o = 6 + 6 * j
                 xi, yi, phii = y[b, o], y[b, o + 1], y[b, o + 2]
@@ -106,7 +109,11 @@ def _observe(y, t, world, a, lo, hi, out, envs):
                 sep2 = min(sep2, (xi - x) ** 2 + (yi - yl) ** 2)
                 for k in range(j + 1, n):
                     q = 6 + 6 * k
-                    sep2 = min(sep2, (xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2)
+                    d2 = (xi - y[b, q]) ** 2 + (yi - y[b, q + 1]) ** 2
+                    sep2 = min(sep2, d2)
+                    near[b, j] = min(near[b, j], d2)
+                    near[b, k] = min(near[b, k], d2)
+                near[b, j] = np.sqrt(near[b, j])
         finite[b] = ok
         min_sep[b] = np.sqrt(sep2) if ok else 0.0
 

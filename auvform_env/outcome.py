@@ -5,7 +5,15 @@ the observation's precision (float32, clipped to +-50 m, +-pi: the values the id
 layout 1 holds, so rewards do not depend on what a follower senses; e_x^2 + e_y^2 is summed in
 float32, as release 0.1.0 did), and -lost_bound^2 on numerical blow-up. Ends: numerical (blow-up or
 non-finite state), formation lost (a follower's |e_xy| above lost_bound), collision (two vehicles
-closer than safety_radius); truncated at the step limit.
+closer than safety_radius; an end only with ``on_collision="terminate"``, the default); truncated at the
+step limit.
+
+Cost (the Safety-Gymnasium convention: a per-step cost next to the reward, for constrained RL), per
+follower from its true distance d to the nearest other vehicle (leader included): 1 when d < safety_radius
+(a collision), else the near-miss ramp ``near_miss_cost * (near_miss_radius - d) / (near_miss_radius -
+safety_radius)`` for d < near_miss_radius, else 0. The ramp (default 0.1 at the safety radius down to 0 at
+1 m) tells a learner it is getting close before anything happens; ``near_miss_cost=0`` gives the pure
+indicator. The episode cost is the sum over steps; the cost rate its mean.
 """
 
 from __future__ import annotations
@@ -26,6 +34,9 @@ class RewardRec(NamedTuple):
     safety_radius: float  # m
     e_lo: tuple  # np.float32 clip bounds of (e_x, e_y, e_phi), as in the observation
     e_hi: tuple
+    terminate_on_collision: bool = True
+    near_miss_radius: float = 1.0  # m
+    near_miss_cost: float = 0.1
 
 
 class Outcome(NamedTuple):
@@ -41,16 +52,18 @@ class Outcome(NamedTuple):
     collision: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
+    cost: np.ndarray  # (B, N)
 
 
 def outcome_buffers(num_envs: int, n: int) -> Outcome:
     f = [np.empty((num_envs, n)) for _ in range(5)]
-    return Outcome(*f, *(np.empty(num_envs, dtype=bool) for _ in range(5)))
+    return Outcome(*f, *(np.empty(num_envs, dtype=bool) for _ in range(5)), np.empty((num_envs, n)))
 
 
 @kernel
-def outcome(errors, act, pos_err, min_sep, ok, finite, steps, max_steps, w, out, done):
-    """Reward terms, U2 and episode ends of one step (module docstring); done[b] |= terminated | truncated."""
+def outcome(errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps, w, out, done):
+    """Reward terms, U2, cost and episode ends of one step (module docstring); done[b] |= terminated | truncated."""
+    band = w.near_miss_radius - w.safety_radius
     for b in range(errors.shape[0]):
         num = not (ok[b] and finite[b])
         far = False
@@ -66,9 +79,18 @@ def outcome(errors, act, pos_err, min_sep, ok, finite, steps, max_steps, w, out,
             lb = w.lost_bound
             out.reward[b, j] = -(lb * lb) if num else out.r_pos[b, j] + out.r_phi[b, j] + out.r_act[b, j]
             far = far or pos_err[b, j] > w.lost_bound
+            d = nearest[b, j]
+            if num:
+                out.cost[b, j] = 0.0
+            elif d < w.safety_radius:
+                out.cost[b, j] = 1.0
+            elif d < w.near_miss_radius and band > 0.0:
+                out.cost[b, j] = w.near_miss_cost * (w.near_miss_radius - d) / band
+            else:
+                out.cost[b, j] = 0.0
         out.numerical[b] = num
         out.lost[b] = far and not num
         out.collision[b] = min_sep[b] < w.safety_radius and not num
-        out.terminated[b] = num or out.lost[b] or out.collision[b]
+        out.terminated[b] = num or out.lost[b] or (out.collision[b] and w.terminate_on_collision)
         out.truncated[b] = steps[b] >= max_steps[b] and not out.terminated[b]
         done[b] = done[b] or out.terminated[b] or out.truncated[b]

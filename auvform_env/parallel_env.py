@@ -7,7 +7,10 @@ actions in [-1, 1]. ``state()`` / ``state_space``: the global state for centrali
 ``-(e_x^2 + e_y^2) - c_phi e_phi^2 - c_u |action|^2`` (Eq. 24 error). Episode end: truncated
 at the scenario duration; terminated when the formation is lost (|e_xy| > lost_bound), on a
 collision (two vehicles closer than safety_radius), or on numerical blow-up
-(``info["numerical_error"]``). Every agent ends together.
+(``info["numerical_error"]``). Every agent ends together. ``info["cost"]`` (per agent, Safety-Gymnasium
+convention: 1 inside the safety radius, a near-miss ramp below 1 m; :mod:`auvform_env.outcome`) and
+``info["min_separation"]`` (to the agent's nearest other vehicle); ``on_collision="continue"`` keeps an
+episode running through collisions so that constrained RL can learn from the cost.
 
 Version history: v0 (0.1.0) first release, observation layout 1; (0.3.0) layout 2 the default, layout 1
 selectable, sensing models, ``state()``.
@@ -94,6 +97,8 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
                 "numerical_error": bool(info["numerical_error"][0]),
                 "formation_lost": bool(info["formation_lost"][0]),
                 "collision": bool(info["collision"][0]),
+                "cost": float(info["cost"][0, i]),
+                "min_separation": float(info["min_separation"][0, i]),
                 "t": float(info["t"][0]),
             }
         observations = {a: obs[0, i] for i, a in enumerate(agents)}

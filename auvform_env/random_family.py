@@ -88,14 +88,42 @@ def _on_grid(t, grid=0.01):
 SLOT_TRIES, PLACE_TRIES = 30, 100  # candidate slot layouts; candidate start poses per follower
 
 
+FEASIBLE_SPEED_FRACTION = 0.9  # a slot may need at most this fraction of the surge limit (room to correct)
+SPEED_GRID_S = 0.1  # s: the path's u_d, r_d are sampled this often to bound a slot's speed
+
+
+@functools.cache
+def _speed_terms(name: str, duration: float) -> np.ndarray:
+    """(3, T): u_d^2, u_d r_d, r_d^2 of the named path on a SPEED_GRID_S grid over [0, duration]."""
+    path, _ = _path_and_start(name)
+    ref = path.reference(np.arange(0.0, duration + SPEED_GRID_S, SPEED_GRID_S))
+    u, r = ref[:, 3], ref[:, 4]
+    return np.stack([u * u, u * r, r * r])
+
+
+def slot_speed_max(name: str, duration: float, rho, bear) -> np.ndarray:
+    """Peak earth-frame speed (m/s) of slots (rho, bearing) carried by a leader on the named path.
+
+    A slot fixed in the leader frame at (rho, phi_d) moves, for a leader on its path (v = 0, u = u_d,
+    r = r_d), with velocity (u_d - rho r_d sin phi_d, rho r_d cos phi_d) in the leader frame, so its speed
+    squared is u_d^2 - 2 rho sin(phi_d) u_d r_d + rho^2 r_d^2 (Eq. 19 differentiated); the peak is taken on a
+    SPEED_GRID_S grid. Earth-fixed slots (Formation 3 style) move with the leader, so this bounds them too.
+    """
+    rho, bear = np.asarray(rho, dtype=float), np.asarray(bear, dtype=float)
+    coef = np.stack([np.ones_like(rho), -2.0 * rho * np.sin(bear), rho * rho], axis=-1)
+    return np.sqrt(np.maximum(coef @ _speed_terms(name, float(duration)), 0.0).max(axis=-1))
+
+
 @kernel
-def _first_layout(rho, bear, gap):
-    """Index of the first candidate layout (rows of rho, bear) whose slots keep ``gap`` from each other
-    and from the leader, or -1."""
+def _first_layout(rho, bear, gap, flyable):
+    """Index of the first candidate layout (rows of rho, bear) that is ``flyable`` and whose slots keep
+    ``gap`` from each other and from the leader, or -1."""
     g2 = gap * gap
     n = rho.shape[1]
     x, y = np.empty(n), np.empty(n)
     for k in range(rho.shape[0]):
+        if not flyable[k]:
+            continue
         ok = True
         for i in range(n):
             x[i], y[i] = rho[k, i] * np.cos(bear[k, i]), rho[k, i] * np.sin(bear[k, i])
@@ -131,15 +159,24 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass).
 
     Slots: the first of SLOT_TRIES uniform layouts (rho in rho_range, any bearing) that keeps
-    min_slot_gap, else rings (_ring_slots). Followers start a uniform offset_range distance from
+    min_slot_gap and, under speed limits, is flyable, else rings (_ring_slots). Flyable (the feasibility
+    rule): every slot's peak speed on the drawn path (:func:`slot_speed_max`) is at most
+    FEASIBLE_SPEED_FRACTION of the surge limit of ``limits``; with ``limits="none"`` every layout is.
+    Followers start a uniform offset_range distance from
     their slots (first of PLACE_TRIES candidates clear of the vehicles already placed), headed
     within 0.5 rad of the leader. Candidates are drawn in bulk: a reset costs tens of microseconds.
     """
-    path, start = _path_and_start(spec.paths[rng.integers(len(spec.paths))])
+    name = spec.paths[rng.integers(len(spec.paths))]
+    path, start = _path_and_start(name)
     n = spec.n_followers
     rho = rng.uniform(*spec.rho_range, size=(SLOT_TRIES, n))
     bear = rng.uniform(-math.pi, math.pi, size=(SLOT_TRIES, n))
-    k = _first_layout(rho, bear, float(spec.min_slot_gap))
+    u_max = _surge_limit(limits)
+    if math.isfinite(u_max):
+        flyable = (slot_speed_max(name, spec.duration, rho, bear) <= FEASIBLE_SPEED_FRACTION * u_max).all(axis=1)
+    else:
+        flyable = np.ones(SLOT_TRIES, dtype=bool)
+    k = _first_layout(rho, bear, float(spec.min_slot_gap), flyable)
     if k >= 0:
         rho, bear = rho[k], bear[k]
     else:
@@ -177,6 +214,13 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
 
 
 _VEHICLE, _GAINS = VehicleParams(), Gains()  # shared by every random scenario (a reset builds no new ones)
+
+
+@functools.cache
+def _surge_limit(limits: str) -> float:
+    from .params import get_limits
+
+    return float(get_limits(limits).speed_array()[0]) if limits else math.inf
 
 
 @functools.cache
