@@ -19,8 +19,9 @@ from .global_state import global_state
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observe, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
-from .perceive import MODE_CODES, perceive, perception_buffers
+from .perceive import MODE_CODES, ObsLayout, perceive, perception_buffers
 from .random_family import random_scenario
+from .safety import filter_commands, safety_rec
 from .scenarios import Scenario, get_scenario
 from .sensing import Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -91,15 +92,20 @@ class FormationBatch:
         self.layout = config.layout
         self.sensing = Sensing(config.sensing, B, N, config.control_dt)
         self._sense_mode = MODE_CODES[config.sensing.mode]
-        # layout 1 under ideal sensing is observe()'s table itself; everything else goes through perceive()
-        self._perceived = self.layout.version == 2 or self.sensing.active
-        self.perceived = perception_buffers(B, N, self.layout.n_neighbours if self.layout.version == 2 else 0)
+        self._filter_on = config.safety_filter == "cbf"
+        # layout 1 under ideal sensing without the filter is observe()'s table itself; everything else goes
+        # through perceive(), whose buffer is layout 2 with the neighbours the observation or the filter needs
+        self._perceived = self.layout.version == 2 or self.sensing.active or self._filter_on
+        k_p = config.n_neighbours if (self.layout.version == 2 or self._filter_on) else 0
+        self.perceived = perception_buffers(B, N, k_p)
         sc = config.sensing.scanner
         self._nb_geom = (float(sc.max_range_m), 0.5 * float(sc.fov_rad))
-        self._obs_lo = self.layout.low if self.layout.version == 2 else np.concatenate(
-            [OBS_LOW, np.zeros(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
-        self._obs_hi = self.layout.high if self.layout.version == 2 else np.concatenate(
-            [OBS_HIGH, np.ones(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
+        full = ObsLayout(2, k_p)
+        self._obs_lo, self._obs_hi = full.low, full.high
+        self.safety = None  # the filter's SafetyRec, set at the first reset
+        self.filter_active = np.zeros((B, N), dtype=bool)
+        self.filter_correction = np.zeros((B, N))
+        self.filter_infeasible = np.zeros((B, N), dtype=bool)
         self.aux = np.zeros((B, N + 1, N_AUX))
         self.done = np.ones(B, dtype=bool)
         self.scenarios: list = [None] * B
@@ -216,6 +222,8 @@ class FormationBatch:
             self.reward_rec = RewardRec(c.c_phi, c.c_u, self.gains.w_phi, c.lost_bound, c.safety_radius,
                                         tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]), c.on_collision == "terminate",
                                         c.near_miss_radius, c.near_miss_cost)  # fmt: skip
+            if self._filter_on:
+                self.safety = safety_rec(c.cbf, c.safety_radius, self.gains, self._scale, self.limits)
         observe(self.y, self.t, self.world, self.gains.a, self.seen, idx)
         self._perceive(idx, True)
 
@@ -237,6 +245,9 @@ class FormationBatch:
         u_in, clipped = np.empty((B, N, 3)), np.empty((B, N), dtype=bool)
         if not prepare_actions(a, self._scale, u_in, clipped):
             raise ValueError("actions must be finite (got NaN or inf)")
+        if self._filter_on:
+            filter_commands(u_in, self.y, self.perceived.obs, self.safety, self.plant, self.filter_active,
+                            self.filter_correction, self.filter_infeasible)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         (advance_parallel if threads > 1 else advance)(
@@ -256,6 +267,8 @@ class FormationBatch:
             "action_clipped": clipped, "numerical_error": out.numerical, "formation_lost": out.lost,
             "collision": out.collision, "position_error": self.pos_err.copy(),
             "min_separation": self.seen.nearest.copy(), "cost": out.cost,
+            "filter_active": self.filter_active.copy(), "filter_correction": self.filter_correction.copy(),
+            "filter_infeasible": self.filter_infeasible.copy(),
             "t": self.t.copy(),
         }  # fmt: skip
         return self.obs.copy(), out.reward, out.terminated, out.truncated, info

@@ -11,6 +11,7 @@ from . import validate as V
 from .params import LIMITS
 from .perceive import LAYOUTS, MAX_NEIGHBOURS, ObsLayout
 from .random_family import RandomSpec
+from .safety import SAFETY_FILTERS, CBFParams
 from .scenarios import SCENARIOS, Scenario
 from .sensing import MODES, SensingSpec
 
@@ -71,6 +72,10 @@ class EnvConfig:
         ``"scanner+acoustic"``, a dict ``{"mode": ..., "scanner": {...}, "acoustic": {...}}`` or a
         :class:`~auvform_env.sensing.SensingSpec` (:mod:`auvform_env.sensing`); stored as a SensingSpec.
         Its scanner's ``n_neighbours`` is set to this config's.
+    safety_filter: ``"none"`` (default) or ``"cbf"``: every follower's velocity command passes through the
+        control-barrier-function filter of :mod:`auvform_env.safety` (velocity mode; needs n_neighbours >= 1;
+        works with either layout: the filter reads the perceived neighbour block itself).
+    cbf: the filter's :class:`~auvform_env.safety.CBFParams` (or a dict of its fields).
     """
 
     scenario: object = "F1"
@@ -94,6 +99,8 @@ class EnvConfig:
     obs_layout: int = 2
     n_neighbours: int = 3
     sensing: object = "ideal"
+    safety_filter: str = "none"
+    cbf: object = None
 
     _label_prefix = ""  # options are named as passed: "control_dt must be ...", not "EnvConfig.control_dt"
 
@@ -134,6 +141,16 @@ class EnvConfig:
         if spec.scanner.n_neighbours != self.n_neighbours:
             spec = replace(spec, scanner=replace(spec.scanner, n_neighbours=int(self.n_neighbours)))
         object.__setattr__(self, "sensing", spec)
+        V.choice(self, "safety_filter", SAFETY_FILTERS, what=list(SAFETY_FILTERS))
+        try:
+            object.__setattr__(self, "cbf", CBFParams.from_options(self.cbf))
+        except ValueError as exc:
+            raise ValueError(f"cbf: {exc}") from None
+        if self.safety_filter == "cbf" and self.action_mode != "velocity":
+            raise ValueError("safety_filter='cbf' filters velocity commands: it needs action_mode='velocity', "
+                             f"got {self.action_mode!r}")  # fmt: skip
+        if self.safety_filter == "cbf" and self.n_neighbours < 1:
+            raise ValueError("safety_filter='cbf' needs the neighbour block: n_neighbours must be >= 1, got 0")
         if isinstance(self.random, dict):
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):

@@ -1,0 +1,293 @@
+"""A control-barrier-function safety filter on every follower's velocity command (option ``safety_filter="cbf"``).
+
+After Wang, Ames & Egerstedt, "Safety barrier certificates for collision-free multirobot systems" (IEEE T-RO
+33(3), 2017): each follower i minimally changes its commanded surge and sway so that, for every vehicle j it
+perceives (the neighbour block of :mod:`auvform_env.perceive`, the leader included when sensed), the barrier
+
+    h_ij = |d|^2 - D^2,   d = p_j - p_i (reference points),   D = safety_radius + margin_m
+
+stays non-negative. Written for the velocity-command interface of Eq. 16: under a held command V_c
+(V_c' = 0) Eq. 16 with the nominal model makes the body velocities obey nu' = K (V_c - nu) (Eq. 17), so
+the command reaches the position only through the velocity loop and h has **relative degree 2** in V_c
+(relative degree 1 would treat the command as the velocity, ignoring the 1/K = 0.1 s lag, i.e. ~0.2 m of
+travel at the closing speeds seen here: as large as the safety radius). The exponential / higher-order CBF
+condition (Nguyen & Sreenath 2016; Xiao & Belta 2019) with rates alpha1, alpha2,
+
+    h'' + (alpha1 + alpha2) h' + alpha1 alpha2 h >= 0,
+
+with h' = 2 d.w (w = p_j' - p_i', the neighbour block's relative velocity) and, in the follower's frame,
+h'' = 2 |w|^2 + 2 d.(a_j - a_i), a_i = nu' + r (-v, u) = K (V_c - nu) + r (-v, u), is linear in (u_c, v_c):
+
+    2 K1 d_x u_c + 2 K2 d_y v_c <= 2|w|^2 + 2 (K1 d_x u + K2 d_y v) + 2 r (d_x v - d_y u) - 2 |d| a_nb
+                                   + (alpha1 + alpha2) h' + alpha1 alpha2 h,
+
+where the neighbour's unknown acceleration enters as its bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
+Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
+and unfiltered vehicles are covered). The yaw-rate command is left alone (it does not appear at this order).
+
+Box constraints: the action box, the velocity limits and the **force limits**: with nu' = K (V_c - nu), Eq. 16's
+force m11 (K1 (u_c - u) - g_u) (g the unforced Eq. 2 acceleration) stays within +-F_u iff u_c lies in
+[u + (g_u - F_u/m11)/K1, u + (g_u + F_u/m11)/K1] (likewise sway), so a filtered command is one the thrusters
+can deliver and the linear model above holds.
+
+The QP, per follower, in normalised action units x = (u_c / s_u, v_c / s_v):
+
+    min |x - x_nom|^2   s.t.  A x <= b (one row per perceived vehicle),  lo <= x <= hi.
+
+Solver, chosen by measurement (``benchmarks/bench_safety.py``): two variables and at most K + 4 rows, so the
+minimiser lies at x_nom, on one constraint line (a projection) or at the intersection of two (KKT in 2-D); the
+compiled solve enumerates those candidates and keeps the feasible one of least cost, which is exact, needs no
+iterations or tolerances, and costs ~0.3 us per active follower. A well-kept package (quadprog, Goldfarb-Idnani)
+solves the same QP in ~10-20 us per call from Python, i.e. ~50-100 ms per step at B = 1024, N = 5 if every
+follower were filtered: 30-60x the whole env step; it is the reference the tests check the compiled solve
+against. When the box and the barrier rows admit no common point (a vehicle that cannot brake in time), the
+filter returns the box point of least worst violation (then least cost) and flags it (``infeasible``).
+
+When the nominal command satisfies every row, the filter is a no-op: the command is returned unchanged, bit for
+bit. ``info["filter_active"]`` and ``info["filter_correction"]`` (|V_c - V_c,nom| over surge and sway, m/s)
+report the interventions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from . import validate as V
+from ._jit import get_num_threads, inlined, jitable, kernel, parallel_kernel, prange, renamed
+from .dynamics import body_accel
+from .perceive import NB0, NBW
+
+SAFETY_FILTERS = ("none", "cbf")
+PARALLEL_MIN_ENVS = 64
+MAX_ROWS = 72  # K <= 64 neighbours + 4 box rows (+ slack)
+FEAS_TOL = 1e-9  # a candidate is feasible when every row holds within this (normalised units)
+
+
+@dataclass(frozen=True)
+class CBFParams:
+    """Parameters of the CBF filter (module docstring).
+
+    margin_m (m): D = safety_radius + margin_m is the distance the barrier keeps: 0.3 m, so D = 0.6 m with the
+        default 0.3 m safety radius; it absorbs the zero-order hold (20 ms at up to ~3 m/s closing speed:
+        <= 6 cm per period), model error and, under the scanner, the range noise (0.05 m + 1 %).
+    alpha1, alpha2 (1/s): the class-K rates. alpha1 = 1 lets a neighbour at distance d close in at most
+        alpha1 (d^2 - D^2) / (2 d) (0.9 m/s at 2 m, 0.3 m/s at 1 m); alpha2 = 2 is the rate at which that
+        velocity-level condition is restored, well below the velocity loop's K = 10 1/s so that the second
+        derivative model (nu' = K (V_c - nu)) is the one that matters.
+    neighbour_accel (m/s^2): the bound a_nb on a perceived vehicle's acceleration (its controller is not
+        known): 0.3 m/s^2, the order of the leader's turning accelerations on the paper's paths (u_d r_d).
+    """
+
+    margin_m: float = 0.3
+    alpha1: float = 1.0
+    alpha2: float = 2.0
+    neighbour_accel: float = 0.3
+
+    def __post_init__(self):
+        V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
+        V.number(self, "alpha1", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
+        V.number(self, "alpha2", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
+        V.number(self, "neighbour_accel", lo=0.0, hi=1e3, unit="m/s^2")
+
+    @classmethod
+    def from_options(cls, value=None) -> CBFParams:
+        if value is None:
+            return cls()
+        if isinstance(value, CBFParams):
+            return value
+        if not isinstance(value, dict):
+            raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
+        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel"]
+        for k in value:
+            if k not in allowed:
+                raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
+        return cls(**value)
+
+
+class SafetyRec(NamedTuple):
+    """The filter's constants (SI units)."""
+
+    dist: float  # D (m)
+    k1: float  # alpha1 + alpha2 (1/s)
+    k0: float  # alpha1 alpha2 (1/s^2)
+    a_nb: float  # m/s^2
+    K1: float  # Eq. 16 gains (1/s)
+    K2: float
+    s_u: float  # action scale (m/s per unit action)
+    s_v: float
+    v_u: float  # velocity limits (m/s; inf = none)
+    v_v: float
+    f_u: float  # force limits (N; inf = none)
+    f_v: float
+
+
+def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
+    sp, fm = limits.speed, limits.force
+    return SafetyRec(float(safety_radius) + params.margin_m, params.alpha1 + params.alpha2,
+                     params.alpha1 * params.alpha2, params.neighbour_accel, gains.K1, gains.K2, float(scale[0]),
+                     float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]))  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------- the 2-D QP
+@inlined
+def _worst(x0, x1, A, b, m):
+    """Largest violation max_k (A_k x - b_k) over the first m rows (<= 0: feasible)."""
+    w = -math.inf
+    for k in range(m):
+        w = max(w, A[k, 0] * x0 + A[k, 1] * x1 - b[k])
+    return w
+
+
+@inlined
+def _consider(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """Score candidate (c0, c1) into best = [x0, x1, cost, worst violation, feasible]: feasible candidates by
+    cost; while none is, candidates clipped to the box by their worst barrier violation, then cost."""
+    w = max(_worst(c0, c1, A, b, m + 4), -1.0)
+    c = (c0 - n0) ** 2 + (c1 - n1) ** 2
+    if w <= FEAS_TOL:
+        if best[4] == 0.0 or c < best[2]:
+            best[0], best[1], best[2], best[3], best[4] = c0, c1, c, w, 1.0
+    elif best[4] == 0.0:
+        k0, k1 = min(max(c0, lo0), hi0), min(max(c1, lo1), hi1)
+        wk = _worst(k0, k1, A, b, m)
+        ck = (k0 - n0) ** 2 + (k1 - n1) ** 2
+        if wk < best[3] or (wk == best[3] and ck < best[2]):
+            best[0], best[1], best[2], best[3] = k0, k1, ck, wk
+
+
+@jitable
+def qp2(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """min (x0 - n0)^2 + (x1 - n1)^2 s.t. A[:m] x <= b[:m] and lo <= x <= hi: exact by enumeration.
+
+    A, b need room for m + 4 rows (the box is written into rows m..m+3); best: a scratch array of 5. In 2-D at
+    most two constraints are active at the minimiser (KKT), so it is one of: the nominal point, its projection
+    on one constraint line (barrier row or box edge), or the intersection of two lines; the feasible candidate
+    of least cost is the solution. Returns (x0, x1, feasible); if no candidate is feasible, the box point of
+    least worst barrier violation (rows are normalised, so violations are distances in action units).
+    """
+    A[m, 0], A[m, 1], b[m] = 1.0, 0.0, hi0
+    A[m + 1, 0], A[m + 1, 1], b[m + 1] = -1.0, 0.0, -lo0
+    A[m + 2, 0], A[m + 2, 1], b[m + 2] = 0.0, 1.0, hi1
+    A[m + 3, 0], A[m + 3, 1], b[m + 3] = 0.0, -1.0, -lo1
+    L = m + 4
+    best[0], best[1], best[2], best[3], best[4] = n0, n1, math.inf, math.inf, 0.0
+    _consider(n0, n1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    if best[4] == 1.0:
+        return n0, n1, True
+    for k in range(L):
+        a0, a1 = A[k, 0], A[k, 1]
+        nn = a0 * a0 + a1 * a1
+        if nn <= 0.0:
+            continue
+        t = (a0 * n0 + a1 * n1 - b[k]) / nn
+        _consider(n0 - t * a0, n1 - t * a1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    for k in range(L):
+        for q in range(k + 1, L):
+            det = A[k, 0] * A[q, 1] - A[k, 1] * A[q, 0]
+            if abs(det) <= 1e-12:  # rows are unit vectors: parallel lines
+                continue
+            c0 = (b[k] * A[q, 1] - A[k, 1] * b[q]) / det
+            c1 = (A[k, 0] * b[q] - b[k] * A[q, 0]) / det
+            _consider(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    return best[0], best[1], best[4] == 1.0
+
+
+@kernel
+def solve_qp2(x_nom, A, b, lo, hi):
+    """:func:`qp2` for one problem from Python (tests, benchmarks): rows A (m, 2) x <= b (normalised here), box
+    lo <= x <= hi. Returns (x (2,), feasible)."""
+    m = A.shape[0]
+    AA = np.empty((m + 4, 2))
+    bb = np.empty(m + 4)
+    for k in range(m):
+        nn = np.sqrt(A[k, 0] ** 2 + A[k, 1] ** 2)
+        AA[k, 0], AA[k, 1], bb[k] = A[k, 0] / nn, A[k, 1] / nn, b[k] / nn
+    best = np.empty(5)
+    x0, x1, ok = qp2(x_nom[0], x_nom[1], AA, bb, m, lo[0], hi[0], lo[1], hi[1], best)
+    out = np.empty(2)
+    out[0], out[1] = x0, x1
+    return out, ok
+
+
+# ---------------------------------------------------------------------------------------------- the filter
+def _filter(u_in, y, nb_obs, rec, plant, active, corr, infeasible, n_chunks):
+    """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
+    buffers whose neighbour block the followers perceive. active/corr/infeasible: (B, N) outputs."""
+    B, n = u_in.shape[0], u_in.shape[1]
+    K = (nb_obs.shape[2] - NB0) // NBW
+    for c in prange(n_chunks):
+        A = np.empty((K + 4, 2))
+        bb = np.empty(K + 4)
+        best = np.empty(5)
+        for b in range(c * B // n_chunks, (c + 1) * B // n_chunks):
+            for j in range(n):
+                o = 6 + 6 * j
+                u, v, r = y[b, o + 3], y[b, o + 4], y[b, o + 5]
+                n0, n1 = u_in[b, j, 0] / rec.s_u, u_in[b, j, 1] / rec.s_v
+                m = 0
+                violated = False
+                ob = nb_obs[b, j]
+                for k in range(K):
+                    q = NB0 + NBW * k
+                    if ob[q + 5] == 0.0:
+                        continue
+                    dx, dy, wu, wv = ob[q], ob[q + 1], ob[q + 2], ob[q + 3]
+                    dn = math.sqrt(dx * dx + dy * dy)
+                    h = dx * dx + dy * dy - rec.dist * rec.dist
+                    hd = 2.0 * (dx * wu + dy * wv)
+                    rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v)
+                           + 2.0 * r * (dx * v - dy * u) - 2.0 * dn * rec.a_nb + rec.k1 * hd + rec.k0 * h)  # fmt: skip
+                    a0, a1 = 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v
+                    na = math.sqrt(a0 * a0 + a1 * a1)
+                    if na <= 0.0:  # on top of each other: no command direction helps
+                        continue
+                    A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
+                    violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
+                    m += 1
+                active[b, j] = violated
+                infeasible[b, j] = False
+                corr[b, j] = 0.0
+                if not violated:
+                    continue  # a no-op, bit for bit
+                # box: action [-1, 1], velocity limits, and the force limits through nu' = K (V_c - nu)
+                gu, gv, _ = body_accel(u, v, r, 0.0, 0.0, 0.0, plant.m11, plant.m22, plant.m33, plant.X_u,
+                                       plant.Y_v, plant.N_r, plant.X_uu, plant.Y_vv, plant.N_rr)  # fmt: skip
+                lo0 = max(-1.0, -rec.v_u / rec.s_u)
+                hi0 = min(1.0, rec.v_u / rec.s_u)
+                lo1 = max(-1.0, -rec.v_v / rec.s_v)
+                hi1 = min(1.0, rec.v_v / rec.s_v)
+                if math.isfinite(rec.f_u):
+                    fl = (u + (gu - rec.f_u / plant.m11) / rec.K1) / rec.s_u
+                    fh = (u + (gu + rec.f_u / plant.m11) / rec.K1) / rec.s_u
+                    if max(lo0, fl) <= min(hi0, fh):
+                        lo0, hi0 = max(lo0, fl), min(hi0, fh)
+                if math.isfinite(rec.f_v):
+                    fl = (v + (gv - rec.f_v / plant.m22) / rec.K2) / rec.s_v
+                    fh = (v + (gv + rec.f_v / plant.m22) / rec.K2) / rec.s_v
+                    if max(lo1, fl) <= min(hi1, fh):
+                        lo1, hi1 = max(lo1, fl), min(hi1, fh)
+                x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
+                infeasible[b, j] = not ok
+                du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
+                u_in[b, j, 0] = x0 * rec.s_u
+                u_in[b, j, 1] = x1 * rec.s_v
+                corr[b, j] = math.sqrt(du * du + dv * dv)
+
+
+_filter_serial = kernel(_filter)
+_filter_parallel = parallel_kernel(renamed(_filter, "_filter_parallel"))
+
+
+def filter_commands(u_in, y, nb_obs, rec: SafetyRec, plant, active, corr, infeasible) -> None:
+    """:func:`_filter` on every env; large batches on every numba thread (same result)."""
+    B = u_in.shape[0]
+    threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
+    (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, nb_obs, rec, plant, active, corr, infeasible,
+                                                          threads)  # fmt: skip
+
+
+__all__ = ["SAFETY_FILTERS", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2", "filter_commands"]
