@@ -25,7 +25,7 @@ from .global_state import state_space
 from .rendering_env import RenderMixin
 
 _INFO_KEYS = ("reward_position", "reward_heading", "reward_action", "U2", "position_error", "action_clipped", "cost",
-              "min_separation")
+              "min_separation", "filter_active", "filter_correction")
 _ENV_INFO_KEYS = ("U1_leader", "numerical_error", "formation_lost", "collision", "t")
 
 

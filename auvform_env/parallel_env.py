@@ -99,6 +99,8 @@ class AUVFormationParallelEnv(RenderMixin, ParallelEnv):
                 "collision": bool(info["collision"][0]),
                 "cost": float(info["cost"][0, i]),
                 "min_separation": float(info["min_separation"][0, i]),
+                "filter_active": bool(info["filter_active"][0, i]),
+                "filter_correction": float(info["filter_correction"][0, i]),
                 "t": float(info["t"][0]),
             }
         observations = {a: obs[0, i] for i, a in enumerate(agents)}

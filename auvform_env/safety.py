@@ -41,7 +41,8 @@ iterations or tolerances, and costs ~0.3 us per active follower. A well-kept pac
 solves the same QP in ~10-20 us per call from Python, i.e. ~50-100 ms per step at B = 1024, N = 5 if every
 follower were filtered: 30-60x the whole env step; it is the reference the tests check the compiled solve
 against. When the box and the barrier rows admit no common point (a vehicle that cannot brake in time), the
-filter returns the box point of least worst violation (then least cost) and flags it (``infeasible``).
+filter returns the box point of least worst violation (the small LP :func:`minimax_box`, by its vertices; then
+the nearest to the nominal command) and flags it (``infeasible``).
 
 When the nominal command satisfies every row, the filter is a no-op: the command is returned unchanged, bit for
 bit. ``info["filter_active"]`` and ``info["filter_correction"]`` (|V_c - V_c,nom| over surge and sway, m/s)
@@ -144,40 +145,63 @@ def _worst(x0, x1, A, b, m):
 
 @inlined
 def _consider(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
-    """Score candidate (c0, c1) into best = [x0, x1, cost, worst violation, feasible]: feasible candidates by
-    cost; while none is, candidates clipped to the box by their worst barrier violation, then cost."""
+    """Keep candidate (c0, c1) in best = [x0, x1, cost, worst violation, feasible] if it is feasible (every row
+    and the box) and cheaper than the best so far."""
     w = max(_worst(c0, c1, A, b, m + 4), -1.0)
     c = (c0 - n0) ** 2 + (c1 - n1) ** 2
     if w <= FEAS_TOL:
         if best[4] == 0.0 or c < best[2]:
             best[0], best[1], best[2], best[3], best[4] = c0, c1, c, w, 1.0
-    elif best[4] == 0.0:
-        k0, k1 = min(max(c0, lo0), hi0), min(max(c1, lo1), hi1)
-        wk = _worst(k0, k1, A, b, m)
-        ck = (k0 - n0) ** 2 + (k1 - n1) ** 2
-        if wk < best[3] or (wk == best[3] and ck < best[2]):
-            best[0], best[1], best[2], best[3] = k0, k1, ck, wk
+
+
+@inlined
+def _take_minimax(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """Keep candidate (c0, c1) in best[0:4] if it lies in the box and has a smaller worst violation (then cost)."""
+    tol = 1e-12
+    if c0 < lo0 - tol or c0 > hi0 + tol or c1 < lo1 - tol or c1 > hi1 + tol:
+        return
+    c0, c1 = min(max(c0, lo0), hi0), min(max(c1, lo1), hi1)
+    w = _worst(c0, c1, A, b, m)
+    c = (c0 - n0) ** 2 + (c1 - n1) ** 2
+    if w < best[3] - 1e-15 or (abs(w - best[3]) <= 1e-15 and c < best[2]):
+        best[0], best[1], best[2], best[3] = c0, c1, c, w
 
 
 @jitable
-def qp2(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
-    """min (x0 - n0)^2 + (x1 - n1)^2 s.t. A[:m] x <= b[:m] and lo <= x <= hi: exact by enumeration.
+def minimax_box(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """The box point minimising the worst violation max_k (A_k x - b_k) of the first m rows (ties: nearest to
+    the nominal point), i.e. the LP min t s.t. A_k x - b_k <= t, lo <= x <= hi, by its vertices: three rows
+    active, two rows and a box edge, or a box corner. Writes best[0:4] = x0, x1, cost, worst violation."""
+    best[2], best[3] = math.inf, math.inf
+    for c0 in (lo0, hi0):
+        for c1 in (lo1, hi1):
+            _take_minimax(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    for i in range(m):
+        for j in range(i + 1, m):
+            # rows i, j equally violated (a_i - a_j) . x = b_i - b_j, on each box edge
+            e0, e1, f = A[i, 0] - A[j, 0], A[i, 1] - A[j, 1], b[i] - b[j]
+            if abs(e1) > 1e-14:
+                for c0 in (lo0, hi0):
+                    _take_minimax(c0, (f - e0 * c0) / e1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+            if abs(e0) > 1e-14:
+                for c1 in (lo1, hi1):
+                    _take_minimax((f - e1 * c1) / e0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+            for k in range(j + 1, m):
+                g0, g1, gf = A[i, 0] - A[k, 0], A[i, 1] - A[k, 1], b[i] - b[k]
+                det = e0 * g1 - e1 * g0
+                if abs(det) > 1e-14:
+                    _take_minimax((f * g1 - e1 * gf) / det, (e0 * gf - f * g0) / det, n0, n1, A, b, m, lo0, hi0,
+                                  lo1, hi1, best)  # fmt: skip
 
-    A, b need room for m + 4 rows (the box is written into rows m..m+3); best: a scratch array of 5. In 2-D at
-    most two constraints are active at the minimiser (KKT), so it is one of: the nominal point, its projection
-    on one constraint line (barrier row or box edge), or the intersection of two lines; the feasible candidate
-    of least cost is the solution. Returns (x0, x1, feasible); if no candidate is feasible, the box point of
-    least worst barrier violation (rows are normalised, so violations are distances in action units).
-    """
-    A[m, 0], A[m, 1], b[m] = 1.0, 0.0, hi0
-    A[m + 1, 0], A[m + 1, 1], b[m + 1] = -1.0, 0.0, -lo0
-    A[m + 2, 0], A[m + 2, 1], b[m + 2] = 0.0, 1.0, hi1
-    A[m + 3, 0], A[m + 3, 1], b[m + 3] = 0.0, -1.0, -lo1
+
+@jitable
+def _enumerate(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """The feasible candidate of least cost (qp2's enumeration); best[4] = 1 if there is one."""
     L = m + 4
     best[0], best[1], best[2], best[3], best[4] = n0, n1, math.inf, math.inf, 0.0
     _consider(n0, n1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
     if best[4] == 1.0:
-        return n0, n1, True
+        return
     for k in range(L):
         a0, a1 = A[k, 0], A[k, 1]
         nn = a0 * a0 + a1 * a1
@@ -193,7 +217,37 @@ def qp2(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
             c0 = (b[k] * A[q, 1] - A[k, 1] * b[q]) / det
             c1 = (A[k, 0] * b[q] - b[k] * A[q, 0]) / det
             _consider(c0, c1, n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
-    return best[0], best[1], best[4] == 1.0
+
+
+@jitable
+def qp2(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best):
+    """min (x0 - n0)^2 + (x1 - n1)^2 s.t. A[:m] x <= b[:m] and lo <= x <= hi: exact by enumeration.
+
+    A, b need room for m + 4 rows (the box is written into rows m..m+3); best: a scratch array of 5. In 2-D at
+    most two constraints are active at the minimiser (KKT), so it is one of: the nominal point, its projection
+    on one constraint line (barrier row or box edge), or the intersection of two lines; the feasible candidate
+    of least cost is the solution. Returns (x0, x1, feasible); if no candidate is feasible (the rows and the
+    box have no common point), the point of the box nearest the nominal one among those of least worst
+    violation (:func:`minimax_box`, then this QP with every row relaxed by that violation; rows are
+    normalised, so violations are distances in action units).
+    """
+    A[m, 0], A[m, 1], b[m] = 1.0, 0.0, hi0
+    A[m + 1, 0], A[m + 1, 1], b[m + 1] = -1.0, 0.0, -lo0
+    A[m + 2, 0], A[m + 2, 1], b[m + 2] = 0.0, 1.0, hi1
+    A[m + 3, 0], A[m + 3, 1], b[m + 3] = 0.0, -1.0, -lo1
+    _enumerate(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    if best[4] == 1.0:
+        return best[0], best[1], True
+    minimax_box(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    x0, x1, w = best[0], best[1], best[3] + 1e-12
+    for k in range(m):
+        b[k] += w
+    _enumerate(n0, n1, A, b, m, lo0, hi0, lo1, hi1, best)
+    for k in range(m):
+        b[k] -= w
+    if best[4] == 1.0:
+        return best[0], best[1], False
+    return x0, x1, False
 
 
 @kernel

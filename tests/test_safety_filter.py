@@ -1,0 +1,214 @@
+"""The CBF safety filter (auvform_env/safety.py): the QP against a reference solver, exact no-op, the barrier kept
+on two vehicles driven head-on, the CBF condition's derivative model against finite differences, options."""
+
+import math
+
+import numpy as np
+import pytest
+
+import auvform_env
+from auvform_env.config import EnvConfig
+from auvform_env.safety import CBFParams, solve_qp2
+from auvform_env.scenarios import get_scenario
+
+quadprog = pytest.importorskip("quadprog")  # the dev extra installs it: the reference solver
+
+
+def _reference(x_nom, A, b, lo, hi):
+    """quadprog (Goldfarb-Idnani) on min |x - x_nom|^2 s.t. A x <= b, lo <= x <= hi."""
+    G = np.eye(2)
+    a = np.asarray(x_nom, float)
+    C = np.vstack([-A, np.eye(2), -np.eye(2)]).T  # quadprog: C^T x >= d
+    d = np.concatenate([-b, lo, -hi])
+    return quadprog.solve_qp(G, a, C, d)[0]
+
+
+def test_qp_matches_quadprog_on_random_feasible_instances():
+    rng = np.random.default_rng(0)
+    n_checked = n_active = 0
+    for _ in range(3000):
+        m = int(rng.integers(1, 9))
+        A = rng.normal(size=(m, 2))
+        x_feas = rng.uniform(-0.5, 0.5, 2)  # a known feasible point keeps the instance feasible
+        b = A @ x_feas + rng.exponential(0.3, m)
+        lo, hi = -rng.uniform(0.6, 1.0, 2), rng.uniform(0.6, 1.0, 2)
+        x_nom = rng.uniform(-2, 2, 2)
+        x, ok = solve_qp2(x_nom, A, b, lo, hi)
+        ref = _reference(x_nom, A, b, lo, hi)
+        assert ok
+        assert np.allclose(x, ref, atol=1e-7), (x, ref)
+        assert np.all(A @ x <= b + 1e-7) and np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9)
+        n_checked += 1
+        n_active += not np.array_equal(x, x_nom)
+    assert n_checked == 3000 and n_active > 1000  # most instances have active constraints
+
+
+def test_qp_returns_the_nominal_point_exactly_when_it_is_feasible():
+    rng = np.random.default_rng(1)
+    for _ in range(500):
+        A = rng.normal(size=(4, 2))
+        x_nom = rng.uniform(-0.9, 0.9, 2)
+        b = A @ x_nom + rng.uniform(0, 1, 4)
+        x, ok = solve_qp2(x_nom, A, b, -np.ones(2), np.ones(2))
+        assert ok and x[0] == x_nom[0] and x[1] == x_nom[1]
+
+
+def test_qp_infeasible_keeps_the_box_and_flags_it():
+    A = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    b = np.array([-0.5, -0.5])  # x0 <= -0.5 and x0 >= 0.5: empty
+    x_nom = np.array([0.9, 0.3])
+    x, ok = solve_qp2(x_nom, A, b, -np.ones(2), np.ones(2))
+    assert not ok and np.all(np.abs(x) <= 1.0)
+    # no worse than the nominal command: of the candidates, the one of least worst violation
+    assert np.max(A @ x - b) == pytest.approx(0.5, abs=1e-12) and x[0] == pytest.approx(0.0, abs=1e-12)
+    assert x[1] == pytest.approx(0.3, abs=1e-12)  # of the minimax points, the nearest to the nominal command
+
+
+def test_infeasible_fallback_is_the_minimax_point():
+    """Against scipy's LP on random infeasible instances: same least worst violation."""
+    from scipy.optimize import linprog
+
+    rng = np.random.default_rng(3)
+    seen = 0
+    for _ in range(400):
+        m = int(rng.integers(2, 6))
+        A = rng.normal(size=(m, 2))
+        A /= np.linalg.norm(A, axis=1, keepdims=True)
+        b = rng.normal(-0.8, 0.5, m)
+        lo, hi = -np.ones(2), np.ones(2)
+        x, ok = solve_qp2(rng.uniform(-1, 1, 2), A, b, lo, hi)
+        if ok:
+            continue
+        seen += 1
+        res = linprog([0, 0, 1], A_ub=np.c_[A, -np.ones(m)], b_ub=b, bounds=[(-1, 1), (-1, 1), (None, None)])
+        assert np.max(A @ x - b) == pytest.approx(res.fun, abs=1e-9)
+    assert seen > 50
+
+
+def _head_on(speed_action=1.0, gap=8.0, offset=0.0, **options):
+    """Two followers 8 m apart, facing each other (optionally offset sideways), driven full ahead."""
+    s = get_scenario("F1")
+    x0, y0 = s.leader0[0] + 15.0, s.leader0[1] + 15.0
+    fol = ((x0, y0, 0.0, 0.0, 0.0, 0.0), (x0 + gap, y0 + offset, math.pi, 0.0, 0.0, 0.0))
+    env = auvform_env.parallel_env(s.with_options(followers0=fol, duration=12.0), lost_bound=1e3,
+                                   on_collision="continue", **options)  # fmt: skip
+    env.reset(seed=0)
+    act = {a: np.array([speed_action, 0.0, 0.0], np.float32) for a in env.possible_agents}
+    d = []
+    active = []
+    while env.agents:
+        _, _, _, _, info = env.step(act)
+        y = env.batch.y[0]
+        d.append(math.hypot(y[6] - y[12], y[7] - y[13]))
+        active.append(info["follower_0"]["filter_active"] if "filter_active" in info["follower_0"] else False)
+    return np.array(d), env
+
+
+@pytest.mark.parametrize("limits", ["none", "realistic"])
+@pytest.mark.parametrize("offset", [0.0, 0.2])
+def test_head_on_barrier_stays_non_negative(limits, offset):
+    """Unfiltered, the two collide; filtered, h = d^2 - D^2 >= 0 (D = 0.3 + 0.3 m) at every step, within the
+    zero-order hold's travel (<= 1 cm here), under either limits."""
+    d_free, _ = _head_on(limits=limits, offset=offset)
+    d_cbf, env = _head_on(limits=limits, offset=offset, safety_filter="cbf")
+    D = env.config.safety_radius + env.config.cbf.margin_m
+    assert d_free.min() < 0.3
+    assert d_cbf.min() >= D - 0.01, d_cbf.min()
+    assert d_cbf[-1] > D  # and they do not stay stuck on the barrier's edge (the filter acts only on approach)
+
+
+def test_filter_is_an_exact_no_op_when_no_constraint_is_active():
+    """Small random commands in F2-1 (followers metres apart): no row is active, and the filtered batch's states
+    equal the unfiltered batch's bit for bit at every step."""
+    from auvform_env.batch import FormationBatch
+
+    batches = [FormationBatch(EnvConfig(scenario="F2-1", limits="realistic", safety_filter=f, lost_bound=1e3), 4)
+               for f in ("none", "cbf")]  # fmt: skip
+    for b in batches:
+        b.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        a = 0.02 * rng.standard_normal((4, 4, 3))
+        for b in batches:
+            _, _, _, _, info = b.step(a.copy())
+        assert not info["filter_active"].any()
+        assert np.array_equal(batches[0].y, batches[1].y)
+
+
+def test_filtered_commands_equal_nominal_where_inactive_in_a_batch():
+    b = auvform_env.batch.FormationBatch(EnvConfig(scenario="F2-1", safety_filter="cbf"), 8)
+    b.reset(seed=2)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a = rng.uniform(-1, 1, (8, 4, 3))
+        _, _, _, _, info = b.step(a)
+        assert np.all(info["filter_correction"][~info["filter_active"]] == 0.0)
+        assert np.all(info["filter_correction"][info["filter_active"]] > 0.0)
+
+
+def test_barrier_derivatives_against_finite_differences():
+    """The filter's model of h' and h'' (module docstring) against finite differences of h along the simulated
+    motion of two followers under held commands (limits none: nu' = K (V_c - nu) holds exactly)."""
+    s = get_scenario("F1")
+    x0, y0 = s.leader0[0] + 15.0, s.leader0[1] + 15.0
+    fol = ((x0, y0, 0.3, 0.5, 0.1, 0.05), (x0 + 5.0, y0 + 1.0, 2.5, 0.8, -0.2, -0.1))
+    env = auvform_env.parallel_env(s.with_options(followers0=fol, duration=5.0), control_dt=0.001, substeps=1,
+                                   lost_bound=1e3)  # fmt: skip
+    env.reset(seed=0)
+    cmd = {"follower_0": np.array([0.4, 0.3, 0.2], np.float32), "follower_1": np.array([0.1, -0.2, 0.0], np.float32)}
+    K1, K2 = 10.0, 10.0
+    hs, pred_d, pred_dd = [], [], []
+    scale = env.config.scale()
+    for _ in range(3):
+        y = env.batch.y[0].copy()
+        p0, p1 = y[6:8], y[12:14]
+        phi0, (u, v, r) = y[8], y[9:12]
+        c, s_ = math.cos(phi0), math.sin(phi0)
+        R = np.array([[c, s_], [-s_, c]])  # earth -> follower 0 frame
+        ob = env.batch.perceived.obs[0, 0]
+        # neighbour slot of follower 1 in follower 0's block
+        q = next(19 + 6 * k for k in range(3) if ob[19 + 6 * k + 5] == 1 and ob[19 + 6 * k + 4] == 0)
+        d = ob[q : q + 2].astype(float)
+        w = ob[q + 2 : q + 4].astype(float)
+        assert np.allclose(d, R @ (p1 - p0), atol=1e-5)
+        uc, vc = cmd["follower_0"][0] * scale[0], cmd["follower_0"][1] * scale[1]
+        # follower 1's acceleration in follower 0's frame (it is not zero here: the model bounds it by a_nb)
+        phi1, (u1, v1, r1) = y[14], y[15:18]
+        uc1, vc1 = cmd["follower_1"][0] * scale[0], cmd["follower_1"][1] * scale[1]
+        a1_body = np.array([K1 * (uc1 - u1) - r1 * v1, K2 * (vc1 - v1) + r1 * u1])
+        c1, s1 = math.cos(phi1 - phi0), math.sin(phi1 - phi0)
+        a1 = np.array([[c1, -s1], [s1, c1]]) @ a1_body
+        a0 = np.array([K1 * (uc - u) - r * v, K2 * (vc - v) + r * u])
+        pred_d.append(2 * d @ w)
+        pred_dd.append(2 * w @ w + 2 * d @ (a1 - a0))
+        for _ in range(1):
+            env.step(cmd)
+    env.reset(seed=0)
+    for _ in range(5):
+        y = env.batch.y[0]
+        hs.append((y[6] - y[12]) ** 2 + (y[7] - y[13]) ** 2)
+        env.step(cmd)
+    dt = 0.001
+    fd1 = (hs[2] - hs[0]) / (2 * dt)
+    fd2 = (hs[2] - 2 * hs[1] + hs[0]) / dt**2
+    assert fd1 == pytest.approx(pred_d[1], rel=2e-3)  # float32 observation: ~1e-6 relative per entry
+    assert fd2 == pytest.approx(pred_dd[1], rel=2e-2, abs=2e-2)
+
+
+@pytest.mark.parametrize("opts,match", [
+    ({"safety_filter": "qp"}, "safety_filter"),
+    ({"safety_filter": "cbf", "action_mode": "force"}, "action_mode"),
+    ({"safety_filter": "cbf", "n_neighbours": 0}, "n_neighbours"),
+    ({"cbf": {"alpha1": 0.0}}, "alpha1"),
+    ({"cbf": {"margin_m": -1.0}}, "margin_m"),
+    ({"cbf": {"gain": 1.0}}, "gain"),
+    ({"cbf": 3}, "cbf"),
+])  # fmt: skip
+def test_bad_filter_options_name_the_field(opts, match):
+    with pytest.raises(ValueError, match=match):
+        EnvConfig(**opts)
+
+
+def test_cbf_params_defaults_are_documented_values():
+    p = CBFParams()
+    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel) == (0.3, 1.0, 2.0, 0.3)
