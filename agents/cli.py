@@ -7,6 +7,10 @@
                           [--limits none|realistic] [--rmap robust|exact|printed]
     auvform table [--limits none,realistic] [--law paper,three-input] [--out FILE.md]
     auvform demo [--out DIR]
+    auvform evaluate [--controllers ...] [--sensing ideal|scanner|acoustic|scanner+acoustic]
+                     [--sensing-option KEY=VALUE ...] [--n-neighbours K] ...   (agents.evaluate)
+    auvform train [--obs-layout 1|2] [--n-neighbours K] [--sensing MODE] ...   (agents.train)
+    auvform report RUN_DIR                                                       (agents.report)
 
 Heavy imports (numba kernels, matplotlib; torch never at module level) happen inside the
 sub-commands, so ``auvform --help`` is instant.

@@ -4,6 +4,8 @@
 
     auvform evaluate --controllers lyapunov,lyapunov-3in,ppo,residual \\
         --scenarios F1,disturbance@none,random-6 --scenario-file my.toml --seeds 0-9 --out runs/eval
+    auvform evaluate --sensing scanner+acoustic --n-neighbours 3 --sensing-option acoustic.latency_s=2 \\
+        --controllers lyapunov-3in,ppo,residual --scenarios F1,F4 --seeds 0-4
 
 Each episode runs through the PettingZoo ParallelEnv (:mod:`auvform_env.parallel_env`): the
 controller's ``act`` gets the stacked observations of all followers and returns their actions,
@@ -22,9 +24,20 @@ seed moves every follower's start uniformly within a disk of that radius (headin
 :func:`perturb_start`), the same way for every scenario, so seeds give different, paired
 episodes. ``random`` and ``random-N`` also draw the scenario itself from the seed.
 
+Sensing and observation layouts. Every controller runs under the evaluation's ``sensing`` (``--sensing``
+ideal | scanner | acoustic | scanner+acoustic, parameters by ``--sensing-option KEY=VALUE``,
+:mod:`agents.sensing_options`) on the same seeded scenarios (the sensors' noise and losses are drawn from the
+episode's seed, so they are paired too), each in an env of *its own* observation layout: the Lyapunov brains
+layout 2 with ``--n-neighbours`` K (default 3), a policy file its file's layout (the shipped ``ppo`` and
+``residual`` are layout 1: 15 floats). A policy trained under another sensing than the evaluation's runs anyway
+(that is the robustness test) and its rows say what it was trained under. Scores come from the true state,
+whatever the sensing. Rows record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``,
+``n_neighbours``, ``trained_sensing`` and ``trained_sensing_options`` (:data:`agents.results.ROW_FIELDS`).
+
 User errors (bad seeds, unknown controllers or scenarios, an ``--out`` that is a file or not
-writable, a negative ``--init-noise``, a non-positive ``--duration``) are found before the first
-episode and reported on one line, exit status 2 (``--debug``: the traceback).
+writable, a negative ``--init-noise``, a non-positive ``--duration``, an unknown ``--sensing``, a bad
+``--sensing-option`` or ``--n-neighbours``) are found before the first episode and reported on one line,
+exit status 2 (``--debug``: the traceback).
 """
 
 from __future__ import annotations
@@ -51,15 +64,50 @@ SHIPPED = {"ppo": "ppo_{mode}.npz", "residual": "residual_{mode}.npz"}
 DEFAULT_SCENARIOS = "F1,disturbance,uncertainty"  # evaluate's --scenarios without --scenario-file
 
 
-def make_controller(name: str, config, policy_dir: str | None = None):
-    """A follower brain by name: 'lyapunov' (paper law), 'lyapunov-3in', 'ppo', 'residual' or 'NAME=FILE.npz'."""
-    from baselines.brains import LyapunovFollower
+def controller_layout(brain, obs_layout: int = 2, n_neighbours: int = 3):
+    """The observation layout ``brain`` reads: a policy's ``layout``, a Lyapunov brain's ``config.layout``, else
+    ``ObsLayout(obs_layout, n_neighbours)`` (the evaluation's)."""
+    from auvform_env.config import EnvConfig
+    from auvform_env.perceive import ObsLayout
 
+    lay = getattr(brain, "layout", None)
+    if isinstance(lay, ObsLayout):
+        return lay
+    cfg = getattr(brain, "config", None)
+    if isinstance(cfg, EnvConfig):
+        return cfg.layout
+    return ObsLayout(obs_layout, n_neighbours)
+
+
+def config_for_layout(config, layout):
+    """``config`` (an EnvConfig) with ``layout``'s observation layout (layout 1: no neighbour slots)."""
+    import dataclasses
+
+    return dataclasses.replace(config, obs_layout=layout.version, n_neighbours=layout.n_neighbours)
+
+
+def load_policy(path: str, config, name: str | None = None):
+    """A policy file in an env of its own layout: ``config`` (the evaluation's) with the file's layout; a policy
+    trained under another sensing than ``config``'s is allowed (the robustness test; rows record it)."""
     from .policy import NumpyPolicy
+
+    pol = NumpyPolicy.load(path, name=name)
+    cfg = config_for_layout(config, pol.layout)
+    pol.check_compatible(cfg, allow_sensing_mismatch=True)
+    return pol.bind(cfg)
+
+
+def make_controller(name: str, config, policy_dir: str | None = None):
+    """A follower brain by name: 'lyapunov' (paper law), 'lyapunov-3in', 'ppo', 'residual' or 'NAME=FILE.npz'.
+
+    ``config``: the evaluation's EnvConfig (limits, action mode, sensing, layout); the Lyapunov brains get it
+    as it is, a policy file its own layout (:func:`load_policy`).
+    """
+    from baselines.brains import LyapunovFollower
 
     if "=" in name:
         label, path = name.split("=", 1)
-        return NumpyPolicy.load(path, name=label, config=config)
+        return load_policy(path, config, name=label)
     if name == "lyapunov":
         return LyapunovFollower("paper", config=config)
     if name == "lyapunov-3in":
@@ -68,7 +116,7 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         path = os.path.join(policy_dir or POLICY_DIR, SHIPPED[name].format(mode=config.action_mode))
         if not os.path.exists(path):
             raise FileNotFoundError(f"no shipped policy for {name!r}: {path} (train one with python -m agents.train)")
-        return NumpyPolicy.load(path, name=name, config=config)
+        return load_policy(path, config, name=name)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz")
 
 
@@ -235,18 +283,32 @@ def true_errors(batch, b: int = 0) -> np.ndarray:
 
 
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
-                duration: float | None = None, name: str | None = None):  # fmt: skip
+                duration: float | None = None, name: str | None = None, obs_layout: int | None = None,
+                n_neighbours: int | None = None, sensing="ideal"):  # fmt: skip
     """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
 
+    The env: ``limits``, ``action_mode``, ``sensing`` and the observation layout ``obs_layout`` /
+    ``n_neighbours`` (None: the controller's own, :func:`controller_layout`); a controller that declares
+    another layout than the env's is refused (ValueError), rather than fed the wrong floats.
     The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
     forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
     controller and are never read back.
     """
     from auvform_env.formation import formation_lyapunov
     from auvform_env.parallel_env import parallel_env
+    from auvform_env.perceive import ObsLayout
     from auvform_env.trajectory import Trajectory
 
-    opts = {"limits": limits, "action_mode": action_mode}
+    own = controller_layout(controller)
+    layout = ObsLayout(own.version if obs_layout is None else obs_layout,
+                       own.n_neighbours if n_neighbours is None else n_neighbours)  # fmt: skip
+    declared = getattr(controller, "layout", None) or getattr(getattr(controller, "config", None), "layout", None)
+    if declared is not None and (declared.version, declared.n_neighbours) != (layout.version, layout.n_neighbours):
+        raise ValueError(f"controller {name or getattr(controller, 'name', '?')!r} reads observation layout "
+                         f"{declared.version} with {declared.n_neighbours} neighbours, but the env was asked for "
+                         f"layout {layout.version} with {layout.n_neighbours}")  # fmt: skip
+    opts = {"limits": limits, "action_mode": action_mode, "obs_layout": layout.version,
+            "n_neighbours": layout.n_neighbours, "sensing": sensing}  # fmt: skip
     if duration is not None and scenario == "random":
         opts["duration"] = float(duration)
     env = parallel_env(scenario, **opts)
@@ -364,19 +426,26 @@ def build_controllers(controllers, config, policy_dir: str | None = None):
 
 def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: str | None = None,
              action_mode: str = "velocity", init_noise: float = 0.0, duration: float | None = None,
-             policy_dir: str | None = None, keep_trajectories: bool = False, progress=None):  # fmt: skip
+             policy_dir: str | None = None, keep_trajectories: bool = False, progress=None, sensing="ideal",
+             n_neighbours: int = 3, obs_layout: int = 2):  # fmt: skip
     """Run every controller on every (scenario, seed); return per-episode rows.
 
     ``controllers``: names (see :func:`make_controller`) or brain objects with ``name``/``act``/``reset``.
     ``scenarios``: specs of :func:`resolve_spec` (names, ``NAME@LIMITS``, ``random``, ``random-N``,
     Scenario objects, ``.toml`` paths); every one is resolved, and every controller loaded, before
-    the first episode runs. With ``out_dir``: ``episodes.csv``, ``eval_meta.json`` and one
-    ``episodes/*.npz`` per episode (:mod:`agents.results`), all :mod:`agents.report` reads.
+    the first episode runs. ``sensing``: a mode, a dict of SensingSpec options (e.g. from
+    :func:`agents.sensing_options.parse_options`) or a SensingSpec; every controller runs under it.
+    ``obs_layout`` / ``n_neighbours``: the layout of the brains that have none of their own (the Lyapunov
+    brains built here, plain objects); a policy runs on its file's layout (module docstring). With
+    ``out_dir``: ``episodes.csv``, ``eval_meta.json`` and one ``episodes/*.npz`` per episode
+    (:mod:`agents.results`), all :mod:`agents.report` reads.
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
     """
     from auvform_env.config import EnvConfig
+    from auvform_env.sensing import SensingSpec
 
     from .results import episode_path, save_episode
+    from .sensing_options import options_text
 
     if not (isinstance(init_noise, (int, float)) and math.isfinite(init_noise) and init_noise >= 0):
         raise ValueError(f"init_noise must be a finite number >= 0 (m), got {init_noise!r}")
@@ -386,19 +455,31 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct integers >= 0, got {seeds}")
     specs_ = resolve_specs(scenarios, limits)
-    cfg = EnvConfig(limits=limits, action_mode=action_mode)
+    cfg = EnvConfig(limits=limits, action_mode=action_mode, sensing=sensing, n_neighbours=n_neighbours,
+                    obs_layout=obs_layout)  # fmt: skip
+    spec = cfg.sensing
     brains, specs = build_controllers(controllers, cfg, policy_dir)
+    env_of = {}  # label -> (layout, what it was trained under or None)
+    for label, brain in brains:
+        trained = getattr(brain, "sensing", None)
+        env_of[label] = (controller_layout(brain, cfg.obs_layout, cfg.n_neighbours),
+                         trained if isinstance(trained, SensingSpec) else None)  # fmt: skip
+    sensed = {"sensing": spec.mode, "sensing_options": options_text(spec)}
     rows, trajs = [], {}
     for sp in specs_:
         for seed in seeds:
             scen = episode_scenario(sp, seed, limits, init_noise, duration)
             for label, brain in brains:
+                lay, trained = env_of[label]
                 t0 = time.perf_counter()
-                traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label)
+                traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label,
+                                       obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=spec)  # fmt: skip
                 row = {"controller": label, "scenario": sp.label, "seed": seed, "limits": sp.limits,
-                       "action_mode": action_mode, "init_noise": float(init_noise),
-                       "duration_s": ep["duration_s"], **score_trajectory(traj, ep),
-                       "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
+                       "action_mode": action_mode, **sensed, "obs_layout": lay.version,
+                       "n_neighbours": lay.n_neighbours, "trained_sensing": trained.mode if trained else "",
+                       "trained_sensing_options": options_text(trained) if trained else "",
+                       "init_noise": float(init_noise), "duration_s": ep["duration_s"],
+                       **score_trajectory(traj, ep), "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 rows.append(row)
                 if out_dir:
                     meta = {"row": row, "episode": ep, "scenario_name": scen.name}
@@ -411,7 +492,9 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
         write_rows(rows, os.path.join(out_dir, "episodes.csv"))
         meta = {"controllers": [b[0] for b in brains], "scenarios": [s.label for s in specs_], "seeds": seeds,
                 "limits": limits, "action_mode": action_mode, "init_noise": init_noise, "duration": duration,
-                "versions": versions(), "policies": _policy_meta(brains), "controller_specs": specs,
+                **_sensing_meta(spec), "n_neighbours": cfg.n_neighbours, "obs_layout": cfg.obs_layout,
+                "controller_layouts": {k: v[0].describe() for k, v in env_of.items()},
+                "versions": versions(), "policies": _policy_meta(brains, spec), "controller_specs": specs,
                 "policy_dir": policy_dir, "episode_files": "episodes/{controller}__{scenario}__s{seed}.npz",
                 }  # fmt: skip
         with open(os.path.join(out_dir, "eval_meta.json"), "w") as fh:
@@ -419,7 +502,17 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     return (rows, trajs) if keep_trajectories else rows
 
 
-def _policy_meta(brains):
+def _sensing_meta(spec, prefix: str = "") -> dict:
+    """``sensing`` (the full record), ``sensing_mode`` and ``sensing_options`` (non-default parameters)."""
+    from .sensing_options import options_text, to_json
+
+    return {f"{prefix}sensing": to_json(spec), f"{prefix}sensing_mode": spec.mode,
+            f"{prefix}sensing_options": options_text(spec)}  # fmt: skip
+
+
+def _policy_meta(brains, spec=None):
+    from .sensing_options import same
+
     out = {}
     for label, b in brains:
         meta = getattr(b, "meta", None)
@@ -427,8 +520,14 @@ def _policy_meta(brains):
             tc = meta.get("train_config", {})
             out[label] = {"residual": meta.get("residual"), "residual_scale": meta.get("residual_scale"),
                           "obs_layout_version": meta.get("obs_layout_version"),
+                          "n_neighbours": meta.get("n_neighbours", 0), "obs_dim": meta.get("obs_dim"),
                           "package_version": meta.get("package_version"), "num_timesteps": meta.get("num_timesteps"),
                           "train_seed": tc.get("seed"), "wall_s": meta.get("wall_s")}  # fmt: skip
+            trained = getattr(b, "sensing", None)
+            if trained is not None:
+                out[label].update(_sensing_meta(trained, "trained_"))
+                if spec is not None:
+                    out[label]["sensing_mismatch"] = not same(trained, spec)
     return out
 
 
@@ -444,10 +543,9 @@ def versions() -> dict:
         except Exception:  # noqa: BLE001 - optional
             v[mod] = None
     from auvform_env.config import EnvConfig
-    from auvform_env.observe import OBS_LAYOUT_VERSION
 
     cfg = EnvConfig()
-    v["obs_layout_version"] = OBS_LAYOUT_VERSION
+    v["default_obs_layout"] = cfg.obs_layout
     v["env_control_dt"] = cfg.control_dt
     v["env_substeps"] = cfg.substeps
     try:
@@ -528,7 +626,23 @@ def _positive(x):
     return x > 0
 
 
+def _int_in(name, lo, hi):
+    def parse(text):
+        try:
+            x = int(text.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in [{lo}, {hi}], got {text!r}") from None
+        if not lo <= x <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in [{lo}, {hi}], got {text!r}")
+        return x
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from auvform_env.perceive import MAX_NEIGHBOURS
+    from auvform_env.sensing import MODES
+
     p = ArgumentParser(prog="auvform evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma list of names or NAME=FILE.npz")
     p.add_argument("--scenarios", default=None,
@@ -542,6 +656,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-noise", type=_finite("--init-noise", _nonneg), default=0.5,
                    help="seeded start perturbation (m), >= 0")  # fmt: skip
     p.add_argument("--duration", type=_finite("--duration", _positive), default=None, help="episode length (s), > 0")
+    p.add_argument("--sensing", default="ideal", choices=MODES,
+                   help="what the followers sense of the leader and each other (auvform_env.sensing), for "
+                        "every controller; a policy trained under other sensing runs anyway (rows say so)")  # fmt: skip
+    p.add_argument("--sensing-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a sensor parameter (repeatable), e.g. scanner.sigma_range_m=0.2, acoustic.latency_s=2, "
+                        "acoustic.loss=0.1, acoustic.burst=true, acoustic.burst.p_bad_to_good=0.3 (SI)")  # fmt: skip
+    p.add_argument("--n-neighbours", type=_int_in("--n-neighbours", 0, MAX_NEIGHBOURS), default=3,
+                   help="neighbour slots K of the layout-2 observation of the Lyapunov brains (policies: their "
+                        "file's layout)")  # fmt: skip
     p.add_argument("--out", default="runs/eval")
     p.add_argument("--report", action="store_true", help="also write report.md and figures")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
@@ -551,12 +674,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _main(argv) -> int:
     from auvform_env.config import EnvConfig
 
+    from .sensing_options import parse_options
+
     args = build_parser().parse_args(argv)
     # every user error is found here, before the first episode
     try:
         seeds = parse_seeds(args.seeds)
+        sensing = parse_options(args.sensing, args.sensing_option)
+        cfg = EnvConfig(limits=args.limits, action_mode=args.action_mode, sensing=sensing,
+                        n_neighbours=args.n_neighbours)  # fmt: skip
         names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-        brains, _ = build_controllers(names, EnvConfig(limits=args.limits, action_mode=args.action_mode))
+        brains, _ = build_controllers(names, cfg)
         listed = args.scenarios if args.scenarios is not None else ("" if args.scenario_file else DEFAULT_SCENARIOS)
         scen = [s.strip() for s in listed.split(",") if s.strip()] + list(args.scenario_file)
         resolve_specs(scen, args.limits)
@@ -570,8 +698,11 @@ def _main(argv) -> int:
               f"return {r['return']:.4g} lost {r['formation_lost']} coll {r['collision']} ({r['wall_s']:.2f} s)",
               flush=True)  # fmt: skip
 
-    evaluate(names, scen, seeds, args.limits, args.out, args.action_mode, args.init_noise, args.duration,
-             progress=progress)  # fmt: skip
+    rows = evaluate(names, scen, seeds, args.limits, args.out, args.action_mode, args.init_noise, args.duration,
+                    progress=progress, sensing=sensing, n_neighbours=args.n_neighbours)  # fmt: skip
+    from .report import overview_table, setting_lines
+
+    print("\n" + "\n".join([*setting_lines(rows), "", *overview_table(rows)]) + "\n")
     print(f"wrote {os.path.join(args.out, 'episodes.csv')} in {time.perf_counter() - t0:.1f} s")
     if args.report:
         from .report import write_report

@@ -2,7 +2,7 @@
 
 The file holds the deterministic actor of an SB3 ``MlpPolicy`` (``mlp_extractor.policy_net`` and
 ``action_net``: the mean action), the VecNormalize observation statistics and a JSON metadata
-record (observation layout version, action mode, control period, residual flag and scale,
+record (observation layout, sensing trained under, action mode, control period, residual flag and scale,
 training config, package version). Every entry is a plain numeric / byte array, so
 ``np.load(path, allow_pickle=False)`` reads it and loading never unpickles anything.
 
@@ -10,14 +10,21 @@ Arrays: ``W0, b0, W1, b1, ...`` (hidden layers, ``W`` of shape (out, in) as torc
 ``W_out, b_out`` (action_net), ``obs_mean, obs_var`` (VecNormalize ``obs_rms``), ``obs_clip``,
 ``obs_eps`` and ``meta`` (UTF-8 JSON as uint8).
 
+Layout and sensing. ``meta`` records the observation layout of the env trained on
+(:meth:`auvform_env.perceive.ObsLayout.describe`: ``obs_layout_version``, ``n_neighbours``, ``obs_dim``,
+``obs_names``) and the sensing it was trained under (``sensing``: :func:`agents.sensing_options.to_json`).
+A file without ``n_neighbours`` / ``sensing`` (release 0.1, e.g. the shipped ``agents/policies/*.npz``, layout 1)
+means 0 neighbours and ``"ideal"``. The network's input size is the file's own ``obs_dim``.
+
 :meth:`NumpyPolicy.load` is strict: before anything is decompressed it reads the zip directory and
 every member's ``.npy`` header and refuses a file whose declared sizes exceed :data:`MAX_TOTAL_BYTES`
 (or one array :data:`MAX_ARRAY_BYTES`); it then checks the whole layout (every array present,
 hidden layers contiguous, shapes chained from the observation size to the 3 actions, one known
 activation per hidden layer, every value finite, ``obs_var`` > 0, ``obs_clip`` > 0) and the metadata
 record. Every failure is a one-line ``ValueError`` naming the field. With ``config=`` (an
-:class:`~auvform_env.config.EnvConfig`) it also refuses a policy trained for another action mode or
-control period (:meth:`NumpyPolicy.check_compatible`).
+:class:`~auvform_env.config.EnvConfig`) it also refuses a policy trained for another observation layout
+(version, neighbour slots, size), action mode or control period, and one trained under another sensing unless
+``allow_sensing_mismatch=True`` (:meth:`NumpyPolicy.check_compatible`).
 """
 
 from __future__ import annotations
@@ -98,20 +105,50 @@ def _finite_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
+def policy_layout(meta, where: str = "policy"):
+    """The :class:`~auvform_env.perceive.ObsLayout` a metadata record declares (``n_neighbours`` absent: 0);
+    ValueError naming the field when the version, the neighbour count, ``obs_dim`` or ``obs_names`` is wrong."""
+    from auvform_env.perceive import LAYOUTS, MAX_NEIGHBOURS, ObsLayout
+
+    lay = meta.get("obs_layout_version")
+    if not isinstance(lay, int) or isinstance(lay, bool):
+        raise ValueError(f"{where}: meta obs_layout_version must be an int, got {lay!r}")
+    if lay not in LAYOUTS:
+        raise ValueError(f"{where}: meta obs_layout_version is {lay}, an unknown observation layout (known: "
+                         f"{list(LAYOUTS)}); retrain or export the policy for a known layout")  # fmt: skip
+    k = meta.get("n_neighbours", 0)
+    if not (isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= MAX_NEIGHBOURS):
+        raise ValueError(f"{where}: meta n_neighbours must be an int in [0, {MAX_NEIGHBOURS}], got {k!r}")
+    if lay == 1 and k != 0:
+        raise ValueError(f"{where}: meta n_neighbours is {k}, but observation layout 1 has no neighbour slots")
+    layout = ObsLayout(lay, k)
+    if "obs_dim" in meta and meta["obs_dim"] != layout.dim:
+        raise ValueError(f"{where}: meta obs_dim is {meta['obs_dim']!r}, but observation layout {lay} with {k} "
+                         f"neighbours has {layout.dim} entries")  # fmt: skip
+    if "obs_names" in meta and meta["obs_names"] != list(layout.names):
+        raise ValueError(f"{where}: meta obs_names do not match observation layout {lay} with {k} neighbours "
+                         f"({layout.dim} entries: {', '.join(layout.names[:3])}, ...); the file was made for "
+                         "another observation layout")  # fmt: skip
+    return layout
+
+
+def policy_sensing(meta, where: str = "policy"):
+    """The :class:`~auvform_env.sensing.SensingSpec` a metadata record was trained under (absent: ideal)."""
+    from .sensing_options import from_json
+
+    return from_json(meta.get("sensing", "ideal"), f"{where}: meta sensing")
+
+
 def validate_meta(meta, where: str = "policy") -> dict:
     """Check the metadata record's fields; returns it. Raises ValueError naming the field."""
     from auvform_env.config import ACTION_MODES
-    from auvform_env.observe import OBS_DIM
 
     if not isinstance(meta, dict):
         raise ValueError(f"{where}: meta must be a JSON object, got {type(meta).__name__}")
     if meta.get("format") != FORMAT:
         raise ValueError(f"{where}: unknown policy format {meta.get('format')!r}, expected {FORMAT!r}")
-    lay = meta.get("obs_layout_version")
-    if not isinstance(lay, int) or isinstance(lay, bool):
-        raise ValueError(f"{where}: meta obs_layout_version must be an int, got {lay!r}")
-    if "obs_dim" in meta and meta["obs_dim"] != OBS_DIM:
-        raise ValueError(f"{where}: meta obs_dim is {meta['obs_dim']!r}, but observations have {OBS_DIM} entries")
+    policy_layout(meta, where)
+    policy_sensing(meta, where)
     if meta.get("action_mode", "velocity") not in ACTION_MODES:
         raise ValueError(f"{where}: meta action_mode must be one of {ACTION_MODES}, got {meta.get('action_mode')!r}")
     dt = meta.get("control_dt", 0.02)
@@ -141,9 +178,9 @@ def validate_meta(meta, where: str = "policy") -> dict:
 def validate_arrays(arrays: dict, meta: dict, where: str = "policy") -> int:
     """Check the network layout of ``arrays`` (without ``meta``) against ``meta``; returns the hidden-layer count.
 
-    Raises ValueError naming the offending array or field.
+    The input size is the layout's (:func:`policy_layout`). Raises ValueError naming the offending array or field.
     """
-    from auvform_env.observe import OBS_DIM
+    dim = policy_layout(meta, where).dim
 
     hidden = sorted(int(k[1:]) for k in arrays if k[:1] in "Wb" and k[1:].isdigit())
     n = max(hidden) + 1 if hidden else 0
@@ -165,7 +202,7 @@ def validate_arrays(arrays: dict, meta: dict, where: str = "policy") -> int:
     if len(acts) != n:
         raise ValueError(f"{where}: meta activations has {len(acts)} entries ({acts}) for {n} hidden layers "
                          f"(one per layer W0..W{n - 1})")  # fmt: skip
-    fan_in = OBS_DIM
+    fan_in = dim
     for k in [f"W{i}" for i in range(n)] + ["W_out"]:
         w, b = arrays[k], arrays["b" + k[1:]]
         if w.ndim != 2 or w.shape[1] != fan_in:
@@ -178,8 +215,9 @@ def validate_arrays(arrays: dict, meta: dict, where: str = "policy") -> int:
     if arrays["W_out"].shape[0] != 3:
         raise ValueError(f"{where}: array 'W_out' has shape {arrays['W_out'].shape}, expected 3 outputs (actions)")
     for k in ("obs_mean", "obs_var"):
-        if arrays[k].shape != (OBS_DIM,):
-            raise ValueError(f"{where}: array {k!r} has shape {arrays[k].shape}, expected ({OBS_DIM},)")
+        if arrays[k].shape != (dim,):
+            raise ValueError(f"{where}: array {k!r} has shape {arrays[k].shape}, expected ({dim},) "
+                             "(the observation size)")  # fmt: skip
     for k in ("obs_clip", "obs_eps"):
         if arrays[k].size != 1 or arrays[k].ndim > 1:
             raise ValueError(f"{where}: array {k!r} has shape {arrays[k].shape}, expected a scalar")
@@ -236,10 +274,28 @@ def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
     return np.clip(base + corr, -1.0, 1.0).astype(np.float32)
 
 
-def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
-    """Write ``model``'s deterministic actor and ``vecnormalize``'s obs statistics to ``path`` (.npz)."""
+def _layout_of_width(dim: int):
+    """The layout whose observation has ``dim`` entries: 15 is layout 1, 19 + 6 K layout 2 with K neighbours."""
+    from auvform_env.perceive import NB0, NBW, ObsLayout
+
+    if dim == ObsLayout(1).dim:
+        return ObsLayout(1, 0)
+    if dim >= NB0 and (dim - NB0) % NBW == 0:
+        return ObsLayout(2, (dim - NB0) // NBW)
+    raise ValueError(f"a network input of {dim} entries is no observation layout's (15, or 19 + 6 K)")
+
+
+def export_policy(model, vecnormalize, meta: dict | None, path: str, config=None) -> str:
+    """Write ``model``'s deterministic actor and ``vecnormalize``'s obs statistics to ``path`` (.npz).
+
+    ``config``: the :class:`~auvform_env.config.EnvConfig` trained on; its observation layout
+    (``config.layout.describe()``), sensing (:func:`agents.sensing_options.to_json`), action mode and control
+    period are recorded (``meta`` keys cannot override the layout or the sensing). Without it the layout is the
+    one of the network's input size and the sensing is recorded as ``"ideal"``.
+    """
     import auvform_env
-    from auvform_env.observe import OBS_DIM, OBS_LAYOUT_VERSION, OBS_NAMES
+
+    from .sensing_options import to_json
 
     policy = model.policy
     if getattr(policy, "features_extractor_class", None) is not None:
@@ -255,29 +311,34 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
     arrays["b_out"] = policy.action_net.bias.detach().cpu().numpy().astype(np.float64)
     if arrays["W_out"].shape[0] != 3:
         raise ValueError(f"expected 3 actions, got {arrays['W_out'].shape[0]}")
+    width = arrays["W0"].shape[1] if ws else arrays["W_out"].shape[1]
+    layout = config.layout if config is not None else _layout_of_width(width)
+    if layout.dim != width:
+        raise ValueError(f"config's observation layout {layout.version} with {layout.n_neighbours} neighbours has "
+                         f"{layout.dim} entries, but the network takes {width}")  # fmt: skip
     if vecnormalize is not None and getattr(vecnormalize, "norm_obs", False):
         arrays["obs_mean"] = np.asarray(vecnormalize.obs_rms.mean, dtype=np.float64)
         arrays["obs_var"] = np.asarray(vecnormalize.obs_rms.var, dtype=np.float64)
         arrays["obs_clip"] = np.array(float(vecnormalize.clip_obs))
         arrays["obs_eps"] = np.array(float(vecnormalize.epsilon))
     else:
-        arrays["obs_mean"] = np.zeros(OBS_DIM)
-        arrays["obs_var"] = np.ones(OBS_DIM) - 1e-8
+        arrays["obs_mean"] = np.zeros(layout.dim)
+        arrays["obs_var"] = np.ones(layout.dim) - 1e-8
         arrays["obs_clip"] = np.array(np.inf)
         arrays["obs_eps"] = np.array(1e-8)
     meta = dict(meta or {})
     tc = meta.get("train_config", {})
-    reserved = ("format", "obs_layout_version", "obs_names", "obs_dim", "action_mode", "control_dt", "residual",
-                "residual_scale", "residual_gate_m", "action_repeat", "activations", "package_version",
-                "algorithm")  # fmt: skip
+    reserved = ("format", "obs_layout_version", "n_neighbours", "obs_names", "obs_dim", "sensing", "action_mode",
+                "control_dt", "residual", "residual_scale", "residual_gate_m", "action_repeat", "activations",
+                "package_version", "algorithm")  # fmt: skip
+    env_mode = config.action_mode if config is not None else tc.get("action_mode", "velocity")
     record = {
         **{k: v for k, v in meta.items() if k not in reserved},
         "format": FORMAT,
-        "obs_layout_version": OBS_LAYOUT_VERSION,
-        "obs_names": list(OBS_NAMES),
-        "obs_dim": OBS_DIM,
-        "action_mode": meta.get("action_mode", tc.get("action_mode", "velocity")),
-        "control_dt": meta.get("control_dt", 0.02),
+        **layout.describe(),
+        "sensing": to_json(config.sensing if config is not None else "ideal"),
+        "action_mode": meta.get("action_mode", env_mode),
+        "control_dt": meta.get("control_dt", float(config.control_dt) if config is not None else 0.02),
         "residual": bool(meta.get("residual", tc.get("residual", False))),
         "residual_scale": float(meta.get("residual_scale", tc.get("residual_scale", 0.0))),
         "residual_gate_m": float(meta.get("residual_gate_m", tc.get("residual_gate_m", 0.0))),
@@ -294,12 +355,19 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str) -> str:
     return path
 
 
+def _describe_layout(layout) -> str:
+    if layout.version == 1:
+        return f"layout 1 ({layout.dim} floats)"
+    return f"layout 2 with {layout.n_neighbours} neighbours ({layout.dim} floats)"
+
+
 class NumpyPolicy:
-    """A shipped policy: ``act(obs (M, 15)) -> actions (M, 3)`` in [-1, 1], numpy only.
+    """A shipped policy: ``act(obs (M, D)) -> actions (M, 3)`` in [-1, 1], numpy only (D = ``layout.dim``).
 
     Implements the follower-brain interface of :mod:`baselines.brains` (``act``, ``reset``,
     ``name``). Residual policies add their bounded correction to the three-input Lyapunov law
-    computed from the same (raw) observation.
+    computed from the same (raw) observation. ``layout`` (:class:`~auvform_env.perceive.ObsLayout`) and
+    ``sensing`` (:class:`~auvform_env.sensing.SensingSpec`) are what it was trained on.
     """
 
     def __init__(self, arrays: dict, meta: dict, name: str | None = None, where: str = "policy"):
@@ -307,6 +375,8 @@ class NumpyPolicy:
         validate_meta(meta, where)
         n_hidden = validate_arrays(arrays, meta, where)
         self.meta = meta
+        self.layout = policy_layout(meta, where)
+        self.sensing = policy_sensing(meta, where)
         self.weights = [(np.asarray(arrays[f"W{k}"], float), np.asarray(arrays[f"b{k}"], float))
                         for k in range(n_hidden)]  # fmt: skip
         self.w_out = np.asarray(arrays["W_out"], float)
@@ -325,29 +395,30 @@ class NumpyPolicy:
         self._held = None
         self._count = 0
         self.name = name or ("residual" if self.residual else "ppo")
+        self.config = None  # the env this policy runs in, once bound (load(config=...), bind)
         self._baseline = None
         if self.residual:
             from auvform_env.config import EnvConfig
-            from baselines.brains import LyapunovFollower
 
-            self._baseline = LyapunovFollower(
-                "three-input", config=EnvConfig(action_mode=self.action_mode, control_dt=self.control_dt)
-            )
+            self._set_baseline(EnvConfig(action_mode=self.action_mode, control_dt=self.control_dt,
+                                         obs_layout=self.layout.version, n_neighbours=self.layout.n_neighbours,
+                                         sensing=self.sensing))  # fmt: skip
+
+    def _set_baseline(self, config) -> None:
+        from baselines.brains import LyapunovFollower
+
+        self._baseline = LyapunovFollower("three-input", config=config)
 
     @classmethod
-    def load(cls, path: str, expected_layout: int | None = None, name: str | None = None,
-             config=None) -> NumpyPolicy:  # fmt: skip
+    def load(cls, path: str, expected_layout: int | None = None, name: str | None = None, config=None,
+             allow_sensing_mismatch: bool = False) -> NumpyPolicy:  # fmt: skip
         """Load ``path`` strictly (see the module docstring); every refusal is a one-line ValueError.
 
-        ``expected_layout`` (default: the installed :data:`auvform_env.observe.OBS_LAYOUT_VERSION`) is the
-        observation layout the file must declare. ``config`` (an :class:`~auvform_env.config.EnvConfig`):
-        also refuse a policy whose action mode or control period differs from that env's
-        (:meth:`check_compatible`).
+        ``expected_layout``: refuse a file of another observation layout version (default: any known one).
+        ``config`` (an :class:`~auvform_env.config.EnvConfig`): also refuse a policy whose observation layout,
+        action mode or control period differs from that env's, or, unless ``allow_sensing_mismatch``, that was
+        trained under another sensing (:meth:`check_compatible`); the policy is then bound to it (:meth:`bind`).
         """
-        from auvform_env.observe import OBS_LAYOUT_VERSION
-
-        if expected_layout is None:
-            expected_layout = OBS_LAYOUT_VERSION
         header = _inspect_npz(path)  # sizes bounded before anything is decompressed
         if "meta" not in header:
             raise ValueError(f"{path} is not an auvform policy file (no 'meta' record)")
@@ -368,33 +439,50 @@ class NumpyPolicy:
             raise ValueError(f"{path}: 'meta' is not UTF-8 JSON ({exc})") from None
         validate_meta(meta, path)
         layout = meta.get("obs_layout_version")
-        if layout != expected_layout:
-            raise ValueError(
-                f"{path} was trained on observation layout {layout}, but layout {expected_layout} is expected "
-                f"(auvform_env.observe.OBS_LAYOUT_VERSION); retrain or export the policy for this layout"
-            )
+        if expected_layout is not None and layout != expected_layout:
+            raise ValueError(f"{path} was trained on observation layout {layout}, but layout {expected_layout} is "
+                             "expected; retrain or export the policy for this layout")  # fmt: skip
         pol = cls(arrays, meta, name=name, where=path)
         pol.path = path
         if config is not None:
-            pol.check_compatible(config)
+            pol.check_compatible(config, allow_sensing_mismatch=allow_sensing_mismatch)
+            pol.bind(config)
         return pol
 
-    def check_compatible(self, config) -> None:
+    def check_compatible(self, config, allow_sensing_mismatch: bool = False) -> None:
         """Raise ValueError (one line, naming the field, the policy's value and the env's) unless this policy
-        was made for ``config``'s observation layout, action mode and control period."""
-        from auvform_env.observe import OBS_LAYOUT_VERSION
+        was made for ``config``'s observation layout (version, neighbour slots, size), action mode and control
+        period, and (unless ``allow_sensing_mismatch``) trained under ``config``'s sensing."""
+        from .sensing_options import describe, same
 
         where = getattr(self, "path", None) or f"policy {self.name!r}"
+        mine, env = self.layout, config.layout
+        if (mine.version, mine.n_neighbours, mine.dim) != (env.version, env.n_neighbours, env.dim):
+            fix = f"obs_layout={mine.version}" + (f", n_neighbours={mine.n_neighbours}" if mine.version == 2 else "")
+            raise ValueError(f"{where}: the policy reads observation {_describe_layout(mine)} but the env's is "
+                             f"{_describe_layout(env)}; build the env with {fix} (auvform evaluate runs each policy "
+                             "on its own layout) or retrain the policy on this layout")  # fmt: skip
         checks = (
-            ("obs_layout_version", self.meta.get("obs_layout_version"), OBS_LAYOUT_VERSION),
             ("action_mode", self.action_mode, config.action_mode),
             ("control_dt", self.control_dt, float(config.control_dt)),
         )
         for field, mine, env in checks:
-            same = math.isclose(mine, env, rel_tol=1e-9, abs_tol=0.0) if field == "control_dt" else mine == env
-            if not same:
+            same_value = math.isclose(mine, env, rel_tol=1e-9, abs_tol=0.0) if field == "control_dt" else mine == env
+            if not same_value:
                 raise ValueError(f"{where}: policy {field} is {mine!r} but the env's is {env!r}; "
                                  f"use a policy trained for this env")  # fmt: skip
+        if not allow_sensing_mismatch and not same(self.sensing, config.sensing):
+            raise ValueError(f"{where}: policy was trained under sensing {describe(self.sensing)} but the env's "
+                             f"sensing is {describe(config.sensing)}; pass allow_sensing_mismatch=True to run it under "
+                             "this sensing anyway (a robustness test), or retrain it under this sensing")  # fmt: skip
+
+    def bind(self, config) -> NumpyPolicy:
+        """Run in ``config``'s env: a residual policy's Lyapunov part gets that env's config (its sensing: the
+        estimator must know what the env measures). Call :meth:`check_compatible` first."""
+        self.config = config
+        if self.residual:
+            self._set_baseline(config)
+        return self
 
     def reset(self, seed=None):
         self._held = None
@@ -414,9 +502,12 @@ class NumpyPolicy:
         return np.clip(x @ self.w_out.T + self.b_out, -1.0, 1.0)
 
     def act(self, obs) -> np.ndarray:
-        """Actions for observations (M, 15). With ``action_repeat`` k > 1 the policy part is recomputed
-        every k calls and held in between (as in training); ``reset()`` restarts the count."""
+        """Actions for observations (M, ``layout.dim``). With ``action_repeat`` k > 1 the policy part is
+        recomputed every k calls and held in between (as in training); ``reset()`` restarts the count."""
         obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
+        if obs.ndim != 2 or obs.shape[1] != self.layout.dim:
+            raise ValueError(f"policy {self.name!r} takes observations of {_describe_layout(self.layout)}, got shape "
+                             f"{obs.shape}; run it in an env with that layout")  # fmt: skip
         if self.action_repeat > 1:
             if self._held is None or self._held.shape[0] != obs.shape[0] or self._count % self.action_repeat == 0:
                 self._held = self.policy_action(self.normalize(obs))

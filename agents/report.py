@@ -10,6 +10,11 @@ and follower forces (Fig. 7 style) of one seed per scenario, drawn from the epis
 (``run_dir/episodes/*.npz``, :mod:`agents.results`). The report only reads files: it runs no
 environment and no controller.
 
+Sensing and layouts: a line under the title states the run's sensing (mode and non-default parameters) and, per
+controller, the observation layout it ran on and the sensing a policy was trained under. When the rows differ in
+sensing (e.g. the CSVs of two runs joined), every table shows it: a controller's label becomes
+``NAME [SENSING]`` and it is compared with the baseline under the same sensing.
+
 ::
 
     auvform report RUN_DIR [--baseline lyapunov-3in] [--no-figures] [--debug]
@@ -163,6 +168,54 @@ def _save(fig, d, name):
     return path
 
 
+def sensing_label(row) -> str:
+    """A row's sensing: ``mode`` or ``mode (KEY=VALUE;...)`` (old rows without the column: ideal)."""
+    opts = row.get("sensing_options", "")
+    return row.get("sensing", "ideal") + (f" ({opts})" if opts else "")
+
+
+def by_sensing(rows) -> tuple[list, dict]:
+    """``(rows, {label: (controller, sensing)})``: when the rows differ in sensing, each controller label becomes
+    ``NAME [SENSING]`` (the tables then show the sensing); else the rows as they are."""
+    varies = len({sensing_label(r) for r in rows}) > 1
+    if not varies:
+        return rows, {r["controller"]: (r["controller"], sensing_label(r)) for r in rows}
+    out, names = [], {}
+    for r in rows:
+        label = f"{r['controller']} [{sensing_label(r)}]"
+        names[label] = (r["controller"], sensing_label(r))
+        out.append({**r, "controller": label})
+    return out, names
+
+
+def setting_lines(rows) -> list:
+    """Lines stating the sensing of the rows and each controller's observation layout (and, for a policy, the
+    sensing it was trained under)."""
+    senses = list(dict.fromkeys(sensing_label(r) for r in rows))
+    lines = [
+        f"Sensing: {', '.join(f'`{x}`' for x in senses)}"
+        + (" (the rows differ: controllers are labelled NAME [SENSING])" if len(senses) > 1 else "")
+        + "."
+    ]
+    parts = []
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        kinds = []
+        for r in rows:
+            if r["controller"] != c:
+                continue
+            lay = r.get("obs_layout", 1)
+            txt = f"layout {lay}" + (f", K={r.get('n_neighbours', 0)}" if lay == 2 else "")
+            trained = r.get("trained_sensing", "")
+            if trained:
+                opts = r.get("trained_sensing_options", "")
+                txt += f", trained under {trained}" + (f" ({opts})" if opts else "")
+            if txt not in kinds:
+                kinds.append(txt)
+        parts.append(f"{c} ({'; '.join(kinds)})")
+    lines.append("Observation layouts: " + ", ".join(parts) + ".")
+    return lines
+
+
 def overview_table(rows) -> list:
     """Markdown lines: scenario x controller, each cell the mean steady RMS (m) over the episodes that ran to
     the end, ``[ended / run]`` and the early ends (c: collisions, l: formation lost, n: numerical)."""
@@ -193,8 +246,9 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
     if not os.path.isdir(run_dir):
         what = "is a file, not a run directory" if os.path.exists(run_dir) else "no such directory"
         raise ResultsError(f"{run_dir}: {what}")
-    rows = read_rows(os.path.join(run_dir, "episodes.csv"))
+    raw = read_rows(os.path.join(run_dir, "episodes.csv"))
     meta = read_meta(run_dir)
+    rows, names = by_sensing(raw)
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
@@ -204,6 +258,8 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
         f"Limits `{meta.get('limits', rows[0]['limits'])}` (a section `NAME@LIMITS` states its own), "
         f"action mode `{meta.get('action_mode', rows[0]['action_mode'])}`,"
         f" seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}) per scenario, start perturbation {meta.get('init_noise', 0)} m.",
+        "",
+        *setting_lines(raw),
         "",
         "Each cell: mean / interquartile mean [95 % bootstrap CI of the mean] over the seeds whose episode ran to the "
         "end (n). Steady RMS = max over followers of the RMS |e_xy| over the last third of the episode; settle = "
@@ -227,15 +283,17 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
             lines.append(f"| {c} | {len(ok)}/{len(rs)} | {lost} | {coll} | " + " | ".join(cells) + " |")
         lines.append("")
         for c in controllers:
-            if c in LEARNED or c.startswith(LEARNED):
+            own, tag = names[c]
+            if own in LEARNED or own.startswith(LEARNED):
                 for base in (baseline, "lyapunov"):
+                    base = base if c == own else f"{base} [{tag}]"
                     if base in controllers and base != c:
                         p, n = prob_beats(rows, c, base, sc)
                         lines.append(f"- P({c} steady RMS < {base}) = {_fmt(p, '.2f')} over {n} paired seeds")
         lines.append("")
     if figures:
         drawn = [sc for sc in scenarios if figure_scenarios is None or sc in figure_scenarios]
-        files = _figures(run_dir, meta, rows, drawn, controllers)
+        files = _figures(run_dir, meta, raw, drawn, list(dict.fromkeys(r["controller"] for r in raw)))
         if not files and drawn:
             lines += [
                 "No figures: this run has no episode files (`episodes/*.npz`); evaluate it again to draw them.",

@@ -2,7 +2,7 @@
 
 A run directory holds::
 
-    episodes.csv                                  one row per episode (ROW_FIELDS)
+    episodes.csv                                  one row per episode (ROW_FIELDS; sensing, layout per row)
     eval_meta.json                                the run's settings, versions, policies
     episodes/{controller}__{scenario}__s{seed}.npz  the recorded Trajectory of each episode
 
@@ -21,14 +21,20 @@ import os
 import numpy as np
 
 ROW_FIELDS = (
-    "controller", "scenario", "seed", "limits", "action_mode", "init_noise", "duration_s", "steps",
+    "controller", "scenario", "seed", "limits", "action_mode", "sensing", "sensing_options", "obs_layout",
+    "n_neighbours", "trained_sensing", "trained_sensing_options", "init_noise", "duration_s", "steps",
     "return", "return_per_follower", "settling_time_s", "steady_rms_m", "steady_rms_mean_m",
     "steady_rms_heading_rad", "peak_force_u", "peak_force_v", "peak_force_r", "rms_force_u", "rms_force_v",
     "rms_force_r", "control_effort", "min_separation_m", "collision", "formation_lost", "numerical_error",
     "terminated_early", "wall_s",
 )  # fmt: skip
-TEXT_FIELDS = ("controller", "scenario", "limits", "action_mode")
-INT_FIELDS = ("seed", "steps")
+OPTIONAL_FIELDS = {"sensing": "ideal", "sensing_options": "", "obs_layout": 1, "n_neighbours": 0,
+                   "trained_sensing": "", "trained_sensing_options": ""}  # fmt: skip
+"""columns an ``episodes.csv`` written before sensing and layout 2 lacks: its rows read as these values (release
+0.1 evaluated every controller on layout 1 under ideal sensing)"""
+TEXT_FIELDS = ("controller", "scenario", "limits", "action_mode", "sensing", "sensing_options", "trained_sensing",
+               "trained_sensing_options")  # fmt: skip
+INT_FIELDS = ("seed", "steps", "obs_layout", "n_neighbours")
 FLAG_FIELDS = ("collision", "formation_lost", "numerical_error", "terminated_early")
 EPISODE_DIR = "episodes"
 EPISODE_ARRAYS = ("t", "poses", "velocities", "commands", "forces", "errors", "lyapunov", "ref", "slots")
@@ -132,14 +138,14 @@ def read_rows(path: str) -> list[dict]:
             header = reader.fieldnames
             if not header:
                 raise ResultsError(f"{path}: empty file (no header)")
-            missing = [k for k in ROW_FIELDS if k not in header]
+            missing = [k for k in ROW_FIELDS if k not in header and k not in OPTIONAL_FIELDS]
             if missing:
                 raise ResultsError(f"{path}: not an episodes.csv (missing columns {', '.join(missing)})")
             for line, r in enumerate(reader, start=2):
                 if None in r or any(v is None for v in r.values()):
                     raise ResultsError(f"{path}: line {line} has {'too many' if None in r else 'too few'} fields "
                                        f"(truncated or corrupt file)")  # fmt: skip
-                row = {}
+                row = {k: v for k, v in OPTIONAL_FIELDS.items() if k not in header}
                 for k, v in r.items():
                     if k in TEXT_FIELDS:
                         row[k] = v

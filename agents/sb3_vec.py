@@ -5,6 +5,9 @@ all followers of a scenario together; the scenario is then reset in the same ste
 convention) and each of its followers gets ``terminal_observation`` and
 ``TimeLimit.truncated`` in its info, so PPO bootstraps truncated episodes correctly (the
 SuperSuit route gets both wrong). ``seed(s)`` seeds the next reset, as SB3 expects.
+
+Observations are the config's layout (``config.layout``: 37 floats by default, 15 with ``obs_layout=1``) under
+its ``sensing``; the observation space is the layout's.
 """
 
 from __future__ import annotations
@@ -16,7 +19,6 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from auvform_env.actions import check_actions
 from auvform_env.batch import FormationBatch
 from auvform_env.config import EnvConfig
-from auvform_env.observe import OBS_DIM, OBS_HIGH, OBS_LOW
 
 
 class FormationVecEnv(VecEnv):
@@ -29,7 +31,8 @@ class FormationVecEnv(VecEnv):
             raise ValueError(f"num_scenarios must be an int in [1, 1000000], got {num_scenarios!r}")
         self.batch = FormationBatch(config, num_scenarios)
         self.n = self.batch.n
-        obs_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, shape=(OBS_DIM,), dtype=np.float32)
+        self.layout = self.batch.layout
+        obs_space = self.layout.space()
         act_space = gym.spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.render_mode = None  # read by SB3 through get_attr during __init__
         super().__init__(num_scenarios * self.n, obs_space, act_space)
@@ -44,7 +47,7 @@ class FormationVecEnv(VecEnv):
         obs = self.batch.reset(seed=self._next_seed)
         self._next_seed = None
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        return obs.reshape(-1, OBS_DIM)
+        return obs.reshape(-1, self.layout.dim)
 
     def step_async(self, actions):
         self._actions = check_actions(actions, (self.num_envs, 3))
@@ -70,7 +73,7 @@ class FormationVecEnv(VecEnv):
                         "TimeLimit.truncated": bool(trunc[b] and not term[b]),
                         "position_error": float(info["position_error"][b, j]),
                     }
-        return obs.reshape(-1, OBS_DIM), rew.reshape(-1).astype(np.float32), np.repeat(ended, N), infos
+        return obs.reshape(-1, self.layout.dim), rew.reshape(-1).astype(np.float32), np.repeat(ended, N), infos
 
     def close(self):
         pass

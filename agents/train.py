@@ -6,6 +6,12 @@
     python -m agents.train --out runs/ppo --resume          # continue an interrupted run
     python -m agents.train --residual --log-std-init -1 --total-timesteps 1000000 --out runs/residual
     python -m agents.train --scenario-file my_formation.toml --out runs/mine   # a scenario from a TOML file
+    python -m agents.train --sensing scanner+acoustic --n-neighbours 3 --out runs/sensed   # under sensing
+    python -m agents.train --obs-layout 1 --init-from runs/ppoFT1 ...   # the 15 floats of the shipped policies
+
+The observation is the env's layout (``--obs-layout``, default 2: 19 + 6 ``--n-neighbours`` floats,
+:mod:`auvform_env.perceive`) under ``--sensing`` (default ideal, :mod:`auvform_env.sensing`); the exported
+policy records both (:mod:`agents.policy`), and ``auvform evaluate`` runs it on its own layout.
 
 The shipped ``agents/policies/ppo_velocity.npz`` is that first run followed by two fine-tuning
 stages (``--init-from``, lower exploration noise and learning rate); ``agents/policies/README.md``
@@ -74,6 +80,14 @@ class TrainConfig:
     """actuator limits: 'none' or 'realistic'"""
     action_mode: str = "velocity"
     """'velocity' (u, v, r commands into Eq. 16) or 'force' (F_u, F_v, tau_r)"""
+    obs_layout: int = 2
+    """observation layout: 2 (the leader information's age and validity and the neighbour block,
+    auvform_env.perceive) or 1 (the 15 floats of release 0.1, e.g. to fine-tune the shipped policies)"""
+    n_neighbours: int = 3
+    """K, the neighbour slots of layout 2 (0-64; layout 1 has none)"""
+    sensing: str = "ideal"
+    """what the followers sense of the leader: ideal, scanner, acoustic or scanner+acoustic (auvform_env.sensing,
+    default parameters; the Python API also takes a dict of SensingSpec options)"""
     duration: float | None = None
     """episode length override (s); None keeps the scenario's (random family: 30 s)"""
     action_repeat: int = 5
@@ -153,6 +167,24 @@ class TrainConfig:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.limits not in ("none", "realistic"):
             raise ValueError(f"limits must be 'none' or 'realistic', got {self.limits!r}")
+        from auvform_env.perceive import LAYOUTS, MAX_NEIGHBOURS
+        from auvform_env.sensing import MODES
+
+        if isinstance(self.obs_layout, bool) or self.obs_layout not in LAYOUTS:
+            raise ValueError(f"obs_layout must be one of {list(LAYOUTS)}, got {self.obs_layout!r}")
+        k = self.n_neighbours
+        if not (isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= MAX_NEIGHBOURS):
+            raise ValueError(f"n_neighbours must be an int in [0, {MAX_NEIGHBOURS}], got {k!r}")
+        if isinstance(self.sensing, str):
+            if self.sensing not in MODES:
+                raise ValueError(f"sensing must be one of {', '.join(MODES)}, got {self.sensing!r}")
+        elif isinstance(self.sensing, dict):
+            from agents.sensing_options import from_json
+
+            from_json(self.sensing, "sensing")
+        else:
+            raise ValueError(f"sensing must be one of {', '.join(MODES)} or a dict of SensingSpec options, "
+                             f"got {self.sensing!r}")  # fmt: skip
         if not (self.residual_scale > 0):
             raise ValueError(f"residual_scale must be > 0, got {self.residual_scale!r}")
         for name in ("total_timesteps", "num_scenarios", "n_steps", "batch_size", "n_epochs", "action_repeat",
@@ -209,6 +241,9 @@ class TrainConfig:
             action_mode=self.action_mode,
             duration=self.duration,
             single=self.single,
+            obs_layout=self.obs_layout,
+            n_neighbours=self.n_neighbours,
+            sensing=self.sensing,
             **kw,
         )
 
@@ -221,6 +256,8 @@ class TrainConfig:
     @classmethod
     def from_json(cls, d: dict) -> TrainConfig:
         d = dict(d)
+        if "obs_layout" not in d:  # a run of release 0.1, before layout 2: the 15 floats, exact sensing
+            d.update(obs_layout=1, n_neighbours=0, sensing="ideal")
         d["net_arch"] = tuple(d.get("net_arch", (64, 64)))
         d["eval_seeds"] = tuple(d.get("eval_seeds", ()))
         allowed = {f.name for f in dataclasses.fields(cls)}
@@ -383,15 +420,16 @@ def build_env(cfg: TrainConfig, monitor_path: str | None = None, append_monitor:
 
 
 def rollout_batch(act_fn, env_config, num_envs: int, seed: int, settle_frac: float = 1 / 3):
-    """Run ``num_envs`` scenarios of ``env_config`` to their end with ``act_fn(obs (M, 15)) -> (M, 3)``.
+    """Run ``num_envs`` scenarios of ``env_config`` to their end with ``act_fn(obs (M, D)) -> (M, 3)``
+    (D = ``env_config.layout.dim``).
 
     Returns per-follower episode returns (B, N) and steady RMS position error over the last
     ``settle_frac`` of each episode (B, N); NaN where an episode ended early.
     """
     from auvform_env.batch import FormationBatch
-    from auvform_env.observe import OBS_DIM
 
     batch = FormationBatch(env_config, num_envs)
+    dim = batch.layout.dim
     obs = batch.reset(seed=seed)
     B, N = batch.num_envs, batch.n
     max_steps = batch.max_steps.copy()
@@ -400,7 +438,7 @@ def rollout_batch(act_fn, env_config, num_envs: int, seed: int, settle_frac: flo
     alive = np.ones(B, dtype=bool)
     k = 0
     while alive.any():
-        act = np.asarray(act_fn(obs.reshape(-1, OBS_DIM)), dtype=float).reshape(B, N, 3)
+        act = np.asarray(act_fn(obs.reshape(-1, dim)), dtype=float).reshape(B, N, 3)
         obs, rew, term, trunc, info = batch.step(np.where(alive[:, None, None], act, 0.0))
         ret[alive] += rew[alive]
         errs[k, alive] = info["position_error"][alive]
@@ -557,7 +595,8 @@ class _Trainer:
         if cfg.eval_f1:
             from auvform_env.config import EnvConfig
 
-            f1 = EnvConfig(scenario="F1", limits=cfg.limits, action_mode=cfg.action_mode)
+            f1 = EnvConfig(scenario="F1", limits=cfg.limits, action_mode=cfg.action_mode, obs_layout=cfg.obs_layout,
+                           n_neighbours=cfg.n_neighbours, sensing=cfg.sensing)  # fmt: skip
             act1 = _sb3_act_fn(
                 self.model, self.vecnorm, cfg.residual, cfg.residual_scale, f1, cfg.action_repeat, cfg.residual_gate_m
             )
@@ -575,6 +614,28 @@ class _Trainer:
         if cfg.verbose:
             print(f"[eval] {row}", flush=True)
         return row
+
+
+def _layout_text(obs_layout: int, n_neighbours: int) -> str:
+    return "--obs-layout 1" if obs_layout == 1 else f"--obs-layout 2 --n-neighbours {n_neighbours}"
+
+
+def check_init_from_layout(cfg: TrainConfig) -> None:
+    """ValueError unless ``cfg.init_from``'s run was trained on ``cfg``'s observation layout (the network's input
+    size and the VecNormalize statistics are the layout's). A run without config.json is not checked."""
+    path = os.path.join(cfg.init_from, "config.json")
+    if not os.path.exists(path):
+        return
+    try:
+        with open(path) as fh:
+            src = TrainConfig.from_json(json.load(fh))
+    except (OSError, ValueError, TypeError) as exc:
+        raise ValueError(f"--init-from {cfg.init_from}: cannot read its config.json: {exc}") from None
+    mine = (cfg.obs_layout, cfg.n_neighbours if cfg.obs_layout == 2 else 0)
+    theirs = (src.obs_layout, src.n_neighbours if src.obs_layout == 2 else 0)
+    if mine != theirs:
+        raise ValueError(f"--init-from {cfg.init_from} was trained with {_layout_text(*theirs)}, this run has "
+                         f"{_layout_text(*mine)}; give the same observation layout")  # fmt: skip
 
 
 def _ppo_kwargs(cfg: TrainConfig):
@@ -644,6 +705,7 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
         model = PPO("MlpPolicy", vecnorm, tensorboard_log=out, **_ppo_kwargs(cfg))
         wall0 = 0.0
         if cfg.init_from:
+            check_init_from_layout(cfg)
             src = PPO.load(os.path.join(cfg.init_from, "model.zip"), device="cpu")
             model.policy.load_state_dict(src.policy.state_dict())
             if cfg.reset_log_std:
@@ -692,12 +754,12 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
     if export:
         from agents.policy import export_policy
 
+        ec = cfg.env_config()
         meta = {"train_config": cfg.to_json(), "num_timesteps": int(n), "wall_s": trainer.wall(),
-                "action_mode": cfg.action_mode, "control_dt": cfg.env_config().control_dt,
-                "env_substeps": cfg.env_config().substeps,
+                "action_mode": cfg.action_mode, "control_dt": ec.control_dt, "env_substeps": ec.substeps,
                 "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0,
                 "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0}  # fmt: skip
-        export_policy(model, vecnorm, meta, os.path.join(out, "policy.npz"))
+        export_policy(model, vecnorm, meta, os.path.join(out, "policy.npz"), config=ec)
     return out
 
 
@@ -829,6 +891,10 @@ def preflight(cfg: TrainConfig, resume: bool) -> TrainConfig:
             if not os.path.exists(os.path.join(cfg.init_from, name)):
                 raise UsageError(f"--init-from {cfg.init_from}: {name} is missing (a finished training run "
                                  f"directory is expected)")  # fmt: skip
+        try:
+            check_init_from_layout(cfg)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     if cfg.scenario_file is not None and not os.path.isfile(cfg.scenario_file):
         raise UsageError(f"--scenario-file {cfg.scenario_file}: no such file")
     try:

@@ -16,7 +16,7 @@ from agents import evaluate as ev  # noqa: E402
 from agents.policy import NumpyPolicy, export_policy  # noqa: E402
 from agents.train import TrainConfig, build_env, residual_action, rollout_batch, train  # noqa: E402
 from auvform_env.config import EnvConfig  # noqa: E402
-from auvform_env.observe import OBS_LAYOUT_VERSION  # noqa: E402
+from auvform_env.perceive import ObsLayout  # noqa: E402
 from baselines.brains import LyapunovFollower  # noqa: E402
 
 torch.set_num_threads(1)
@@ -57,8 +57,9 @@ def test_short_ppo_holds_the_formation(tmp_path):
     """A ~20 s PPO run on one follower starting 0.3-1 m from its slot (random paths and slots, no disturbances,
     6 s episodes) holds the slot: steady RMS |e_xy| over the last third, on 16 held-out scenarios.
 
-    Measured on seed 0: mean 0.58 m, worst 1.43 m (seed 1: 1.40 / 2.40 m); zero or random actions drift to
-    6.8 m (some lose the formation), the three-input law 0.04 m.
+    Measured on seed 0 with the default observation (layout 2, 37 floats): mean 0.62 m, worst 1.67 m (layout 1,
+    15 floats: 0.58 / 1.43 m; seed 1: 1.40 / 2.40 m); zero or random actions drift to 6.8 m (some lose the
+    formation), the three-input law 0.04 m.
     """
     cfg = TrainConfig(scenario="random", n_followers=1, random_options=EASY, duration=6.0, num_scenarios=16,
                       total_timesteps=60_000, n_steps=40, batch_size=640, n_epochs=10, gamma=0.95, action_repeat=5,
@@ -98,19 +99,50 @@ def test_interrupt_and_resume_reach_same_step_count(tmp_path):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_numpy_policy_matches_sb3(tiny_run):
-    cfg, model, vn = _load(tiny_run)
-    pol = NumpyPolicy.load(os.path.join(tiny_run, "policy.npz"))
+def _meta(path):
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(z["meta"].tobytes().decode())
+
+
+def _matches_sb3(run):
+    cfg, model, vn = _load(run)
+    pol = NumpyPolicy.load(os.path.join(run, "policy.npz"), config=cfg.env_config())
     rng = np.random.default_rng(1)
-    obs = vn.venv.reset() + rng.normal(0, 2, (len(vn.venv.reset()), 15)).astype(np.float32)
-    obs = np.concatenate([obs, rng.normal(0, 3, (64, 15)).astype(np.float32)])
+    first = vn.venv.reset()
+    d = first.shape[1]
+    assert d == cfg.env_config().layout.dim == pol.layout.dim
+    obs = first + rng.normal(0, 2, first.shape).astype(np.float32)
+    obs = np.concatenate([obs, rng.normal(0, 3, (64, d)).astype(np.float32)])
     expected, _ = model.predict(vn.normalize_obs(obs), deterministic=True)
     np.testing.assert_allclose(pol.act(obs), expected, atol=1e-5)
     np.testing.assert_allclose(pol.policy_action(vn.normalize_obs(obs)), expected, atol=1e-5)
-    with np.load(os.path.join(tiny_run, "policy.npz"), allow_pickle=False) as z:
-        meta = json.loads(z["meta"].tobytes().decode())
-    assert meta["obs_layout_version"] == OBS_LAYOUT_VERSION and meta["action_mode"] == "velocity"
-    assert meta["train_config"]["total_timesteps"] == 200
+    return cfg, pol
+
+
+def test_numpy_policy_matches_sb3(tiny_run):
+    cfg, pol = _matches_sb3(tiny_run)
+    meta = _meta(os.path.join(tiny_run, "policy.npz"))
+    assert (meta["obs_layout_version"], meta["n_neighbours"], meta["obs_dim"]) == (2, 3, 37)  # the default layout
+    assert meta["obs_names"] == list(ObsLayout(2, 3).names) and meta["sensing"]["mode"] == "ideal"
+    assert meta["action_mode"] == "velocity" and meta["train_config"]["total_timesteps"] == 200
+
+
+def test_layout_2_policy_with_sensing_round_trips(tmp_path):
+    """Trained on layout 2 with one neighbour slot under acoustic sensing: the file records both, the numpy
+    policy equals SB3's, and it is refused on another layout and (unless allowed) under another sensing."""
+    out = str(tmp_path / "run")
+    train(TrainConfig(total_timesteps=128, out_dir=out, n_neighbours=1, sensing="acoustic", **TINY))
+    cfg, pol = _matches_sb3(out)
+    meta = _meta(os.path.join(out, "policy.npz"))
+    assert (meta["obs_layout_version"], meta["n_neighbours"], meta["obs_dim"]) == (2, 1, 25)
+    assert meta["sensing"]["mode"] == "acoustic" and meta["sensing"]["acoustic"]["loss"] == 0.1
+    assert pol.layout == ObsLayout(2, 1) and pol.sensing == cfg.env_config().sensing
+    path = os.path.join(out, "policy.npz")
+    with pytest.raises(ValueError, match="layout 2 with 1 neighbours .* but the env's is layout 2 with 3"):
+        NumpyPolicy.load(path, config=EnvConfig(sensing="acoustic"))
+    with pytest.raises(ValueError, match="trained under sensing acoustic but the env's sensing is ideal"):
+        NumpyPolicy.load(path, config=EnvConfig(n_neighbours=1))
+    NumpyPolicy.load(path, config=EnvConfig(n_neighbours=1), allow_sensing_mismatch=True)
 
 
 def test_residual_policy_adds_to_lyapunov(tiny_residual):
@@ -127,11 +159,18 @@ def test_residual_policy_adds_to_lyapunov(tiny_residual):
 def test_mismatched_layout_refused(tiny_run, tmp_path):
     path = os.path.join(tiny_run, "policy.npz")
     with pytest.raises(ValueError, match="observation layout"):
-        NumpyPolicy.load(path, expected_layout=OBS_LAYOUT_VERSION + 1)
-    _, model, vn = _load(tiny_run)
+        NumpyPolicy.load(path, expected_layout=1)
+    cfg, model, vn = _load(tiny_run)
     other = str(tmp_path / "p.npz")
-    export_policy(model, vn, {"obs_layout_version": 99}, other)  # a meta key cannot override the layout
-    assert NumpyPolicy.load(other).meta["obs_layout_version"] == OBS_LAYOUT_VERSION
+    # meta keys cannot override the layout or the sensing
+    export_policy(model, vn, {"obs_layout_version": 99, "n_neighbours": 5, "sensing": "scanner"}, other,
+                  config=cfg.env_config())  # fmt: skip
+    back = NumpyPolicy.load(other)
+    assert back.layout == ObsLayout(2, 3) and back.sensing.mode == "ideal"
+    export_policy(model, vn, None, other)  # without the env: the layout of the network's input, ideal sensing
+    assert NumpyPolicy.load(other).layout == ObsLayout(2, 3)
+    with pytest.raises(ValueError, match="has 15 entries, but the network takes 37"):
+        export_policy(model, vn, None, other, config=EnvConfig(obs_layout=1))
 
 
 def _controllers(run):
@@ -186,7 +225,7 @@ def test_action_repeat_holds_policy_action(tiny_run):
     pol = NumpyPolicy.load(os.path.join(tiny_run, "policy.npz"))
     pol.action_repeat = 3
     rng = np.random.default_rng(2)
-    obs = [rng.normal(0, 2, (4, 15)).astype(np.float32) for _ in range(6)]
+    obs = [rng.normal(0, 2, (4, pol.layout.dim)).astype(np.float32) for _ in range(6)]
     pol.reset()
     acts = [pol.act(o) for o in obs]
     np.testing.assert_array_equal(acts[0], acts[2])

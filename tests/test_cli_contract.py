@@ -37,6 +37,37 @@ CASES = [
     "report", "report missing_dir", "report emptydir", "report truncdir", "report existing_file",
 ]  # fmt: skip
 
+# the options of sensing and observation layouts: each bad value's one line names the option (the needle)
+NEW_OPTIONS = {
+    "evaluate --sensing sonar": "--sensing",
+    "evaluate --sensing ''": "--sensing",
+    "evaluate --n-neighbours -1": "--n-neighbours",
+    "evaluate --n-neighbours 65": "--n-neighbours",
+    "evaluate --n-neighbours 2.5": "--n-neighbours",
+    "evaluate --n-neighbours x": "--n-neighbours",
+    "evaluate --sensing-option x=1": "--sensing-option",
+    "evaluate --sensing scanner --sensing-option scanner.sigma_range_m": "--sensing-option",
+    "evaluate --sensing scanner --sensing-option scanner.sigma_range_m=abc": "--sensing-option",
+    "evaluate --sensing scanner --sensing-option scanner.sigma_range_m=nan": "--sensing-option",
+    "evaluate --sensing scanner --sensing-option scanner.rate_hz=-1": "rate_hz",
+    "evaluate --sensing scanner --sensing-option scanner.range=5": "--sensing-option",
+    "evaluate --sensing scanner --sensing-option scanner.n_neighbours=5": "--n-neighbours",
+    "evaluate --sensing scanner --sensing-option acoustic.loss=0.2": "--sensing-option",
+    "evaluate --sensing-option acoustic.loss=0.2": "--sensing-option",
+    "evaluate --sensing acoustic --sensing-option acoustic.loss=1.5": "acoustic.loss",
+    "evaluate --sensing acoustic --sensing-option acoustic.loss=0.1 --sensing-option acoustic.loss=0.2": "twice",
+    "evaluate --sensing acoustic --sensing-option acoustic.burst=maybe": "acoustic.burst",
+    "evaluate --sensing acoustic --sensing-option acoustic.burst.p_bad=0.1": "--sensing-option",
+    "evaluate --sensing acoustic --sensing-option acoustic.burst.loss_in_bad=2": "loss_in_bad",
+    "evaluate --sensing acoustic --sensing-option acoustic.packet_s=5": "msg_period_s",
+    "train --obs-layout 3": "obs_layout",
+    "train --obs-layout x": "--obs-layout",
+    "train --n-neighbours -1": "n_neighbours",
+    "train --n-neighbours 65": "n_neighbours",
+    "train --sensing sonar": "sensing",
+}
+CASES += list(NEW_OPTIONS)
+
 
 @pytest.fixture
 def workdir(tmp_path, monkeypatch):
@@ -68,6 +99,18 @@ def test_user_error_is_one_line_and_exit_2(line, workdir, capsys, monkeypatch):
     assert rc == 2, (line, rc, err)
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0] and "Traceback" not in err, (line, err)
+
+
+@pytest.mark.parametrize("line", sorted(NEW_OPTIONS))
+def test_new_option_errors_name_the_option(line, workdir, capsys, monkeypatch):
+    from agents import evaluate, train
+
+    monkeypatch.setattr(evaluate, "run_episode", lambda *a, **k: pytest.fail(f"an episode ran: {line}"))
+    monkeypatch.setattr(train, "train", lambda *a, **k: pytest.fail(f"training ran: {line}"))
+    rc = cli.main(shlex.split(line))
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, (line, err)
+    assert NEW_OPTIONS[line] in err, (line, err)
 
 
 def test_contract_covers_every_command():

@@ -261,7 +261,7 @@ def test_sb3_adapter_equals_parallel_env():
     venv.seed(4)
     vo = venv.reset()
     po = [_obs_array(e, e.reset(seed=b)[0]) for b, e in enumerate(envs)]
-    assert vo.shape == (B * N, 15)
+    assert vo.shape == (B * N, cfg.layout.dim) and venv.observation_space == cfg.layout.space()
     assert vo.tobytes() == np.concatenate(po).tobytes()
     act = _policy(cfg, 0)
     ends = 0
@@ -327,7 +327,7 @@ def test_sb3_terminal_observation_on_termination():
     assert vd.all()
     for info in vinfo:
         assert info["TimeLimit.truncated"] is False
-        assert info["terminal_observation"].shape == (15,)
+        assert info["terminal_observation"].shape == (cfg.layout.dim,)
         assert np.hypot(*info["terminal_observation"][:2]) > 0.5
 
 

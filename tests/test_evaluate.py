@@ -436,3 +436,125 @@ def test_overview_table_cells():
     assert lines[0] == "| scenario | a | b |"
     assert lines[2] == "| F1 | 0.2 [2/2] | 0.2 [1/2] (1c) |"
     assert lines[3] == "| F4 | - [0/1] (1l) | 0.5 [1/1] |"
+
+
+# ----------------------------------------------------------------------------- sensing and observation layouts
+
+
+def test_each_controller_runs_on_its_own_layout_under_the_evaluation_sensing():
+    """Lyapunov brains on layout 2 (K = n_neighbours), the shipped policies on their file's layout 1; under ideal
+    sensing layout 2's first 15 entries are layout 1's, so the Lyapunov rows equal a layout-1 evaluation's."""
+    kw = dict(scenarios=["F1"], seeds=[0], duration=1.0, init_noise=0.3)
+    rows = ev.evaluate(["lyapunov-3in", "ppo", "residual"], n_neighbours=2, **kw)
+    assert [(r["obs_layout"], r["n_neighbours"]) for r in rows] == [(2, 2), (1, 0), (1, 0)]
+    assert [r["sensing"] for r in rows] == ["ideal"] * 3 and {r["sensing_options"] for r in rows} == {""}
+    assert [r["trained_sensing"] for r in rows] == ["", "ideal", "ideal"]
+    (v1,) = ev.evaluate(["lyapunov-3in"], obs_layout=1, **kw)
+    assert (v1["obs_layout"], v1["n_neighbours"]) == (1, 0)
+    drop = ("wall_s", "obs_layout", "n_neighbours")
+    assert strip([v1], drop) == strip(rows[:1], drop)
+
+
+def test_sensing_reaches_every_controller_and_is_recorded(tmp_path):
+    kw = dict(scenarios=["F1"], seeds=[0], duration=3.0, init_noise=0.3)
+    names = ["lyapunov-3in", "ppo", "residual"]
+    ideal = ev.evaluate(names, **kw)
+    opts = {"mode": "scanner+acoustic", "acoustic": {"latency_s": 2.0, "loss": 0.2}}
+    sensed = ev.evaluate(names, sensing=opts, out_dir=str(tmp_path / "run"), **kw)
+    for a, b in zip(ideal, sensed):  # the same scenario, other information: another closed loop
+        assert a["return"] != b["return"], a["controller"]
+    assert {r["sensing"] for r in sensed} == {"scanner+acoustic"}
+    assert {r["sensing_options"] for r in sensed} == {"acoustic.latency_s=2.0;acoustic.loss=0.2"}
+    again = ev.evaluate(names, sensing=opts, **kw)  # the sensors' noise and losses come from the seed
+    assert strip(again) == strip(sensed)
+    back = results.read_rows(str(tmp_path / "run" / "episodes.csv"))
+    assert [(r["sensing"], r["obs_layout"], r["n_neighbours"], r["trained_sensing"]) for r in back] == [
+        ("scanner+acoustic", 2, 3, ""), ("scanner+acoustic", 1, 0, "ideal"), ("scanner+acoustic", 1, 0, "ideal")]
+    meta = results.read_meta(str(tmp_path / "run"))
+    assert meta["sensing_mode"] == "scanner+acoustic" and meta["sensing"]["acoustic"]["latency_s"] == 2.0
+    assert meta["n_neighbours"] == 3 and meta["controller_layouts"]["ppo"]["obs_dim"] == 15
+    assert meta["controller_layouts"]["lyapunov-3in"]["obs_dim"] == 37
+    for p in ("ppo", "residual"):
+        assert meta["policies"][p]["trained_sensing_mode"] == "ideal" and meta["policies"][p]["sensing_mismatch"]
+
+
+def test_bad_sensing_options_are_refused_before_any_episode(monkeypatch):
+    monkeypatch.setattr(ev, "run_episode", lambda *a, **k: pytest.fail("an episode ran"))
+    with pytest.raises(ValueError, match="sensing"):
+        ev.evaluate(["lyapunov"], ["F1"], [0], sensing="sonar")
+    with pytest.raises(ValueError, match="rate_hz"):
+        ev.evaluate(["lyapunov"], ["F1"], [0], sensing={"mode": "scanner", "scanner": {"rate_hz": 0.0}})
+    with pytest.raises(ValueError, match="n_neighbours"):
+        ev.evaluate(["lyapunov"], ["F1"], [0], n_neighbours=-1)
+
+
+def test_sensing_option_text_round_trips():
+    from agents.sensing_options import options_text, parse_options, spec_of
+
+    items = ["scanner.sigma_range_m=0.2", "acoustic.latency_s=2", "acoustic.loss=0.2", "acoustic.burst=true"]
+    spec = spec_of(parse_options("scanner+acoustic", items))
+    assert spec.scanner.sigma_range_m == 0.2 and spec.acoustic.latency_s == 2.0
+    assert spec.acoustic.burst is not None and spec.acoustic.burst.mean_loss == pytest.approx(0.2)
+    text = options_text(spec)
+    assert spec_of(parse_options("scanner+acoustic", text.split(";"))) == spec
+    assert options_text(spec_of("scanner+acoustic")) == "" and options_text(spec_of("acoustic")) == ""
+    # parameters of a sensor the mode does not use are not the row's
+    assert options_text(spec_of({"mode": "scanner", "acoustic": {"loss": 0.3}})) == ""
+
+
+def test_cli_evaluate_under_sensing_end_to_end(tmp_path, capsys):
+    from agents.cli import main
+
+    out = tmp_path / "ev"
+    rc = main(["evaluate", "--sensing", "scanner+acoustic", "--n-neighbours", "3", "--controllers",
+               "lyapunov-3in,ppo,residual", "--scenarios", "F1", "--seeds", "0", "--duration", "10", "--out",
+               str(out)])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert rc == 0
+    rows = results.read_rows(str(out / "episodes.csv"))
+    assert [r["controller"] for r in rows] == ["lyapunov-3in", "ppo", "residual"]
+    assert {r["sensing"] for r in rows} == {"scanner+acoustic"}
+    assert [(r["obs_layout"], r["n_neighbours"], r["trained_sensing"]) for r in rows] == [
+        (2, 3, ""), (1, 0, "ideal"), (1, 0, "ideal")]  # fmt: skip
+    assert all(r["steps"] == 500 and math.isfinite(r["return"]) for r in rows)
+    header = (out / "episodes.csv").read_text().splitlines()[0].split(",")
+    assert {"sensing", "sensing_options", "obs_layout", "n_neighbours", "trained_sensing"} <= set(header)
+    assert "Sensing: `scanner+acoustic`." in printed and "ppo (layout 1, trained under ideal)" in printed
+    assert "| scenario | lyapunov-3in | ppo | residual |" in printed
+    rc = main(["evaluate", "--sensing", "acoustic", "--sensing-option", "acoustic.latency_s=2", "--controllers",
+               "lyapunov-3in", "--scenarios", "F1", "--seeds", "0", "--duration", "1", "--out", str(tmp_path / "o")])
+    assert rc == 0
+    (row,) = results.read_rows(str(tmp_path / "o" / "episodes.csv"))
+    assert (row["sensing"], row["sensing_options"]) == ("acoustic", "acoustic.latency_s=2.0")
+
+
+def test_report_shows_the_sensing_when_rows_differ(tmp_path):
+    from agents.report import write_report
+
+    kw = dict(scenarios=["F1"], seeds=[0, 1], duration=0.6, init_noise=0.3)
+    ev.evaluate(["lyapunov-3in", "ppo"], out_dir=str(tmp_path / "a"), **kw)
+    ev.evaluate(["lyapunov-3in", "ppo"], sensing="scanner", out_dir=str(tmp_path / "b"), **kw)
+    text = open(write_report(str(tmp_path / "b"), figures=False)).read()
+    assert "Sensing: `scanner`." in text and "ppo (layout 1, trained under ideal)" in text
+    assert "| ppo |" in text and "[scanner]" not in text  # one sensing: the labels stay
+    both = tmp_path / "both"
+    both.mkdir()
+    a = (tmp_path / "a" / "episodes.csv").read_text().splitlines()
+    b = (tmp_path / "b" / "episodes.csv").read_text().splitlines()
+    (both / "episodes.csv").write_text("\n".join(a + b[1:]) + "\n")
+    text = open(write_report(str(both), figures=False)).read()
+    for label in ("lyapunov-3in [ideal]", "ppo [ideal]", "lyapunov-3in [scanner]", "ppo [scanner]"):
+        assert f"| {label} |" in text, label
+    assert "P(ppo [scanner] steady RMS < lyapunov-3in [scanner])" in text
+    assert "P(ppo [ideal] steady RMS < lyapunov-3in [ideal])" in text
+
+
+def test_old_episode_csv_reads_as_layout_1_ideal(tmp_path):
+    out = tmp_path / "run"
+    ev.evaluate(["lyapunov"], ["F1"], [0], duration=0.3, out_dir=str(out))
+    path = out / "episodes.csv"
+    lines = [line.split(",") for line in path.read_text().splitlines()]
+    new = [i for i, k in enumerate(lines[0]) if k in results.OPTIONAL_FIELDS]
+    path.write_text("\n".join(",".join(v for i, v in enumerate(line) if i not in new) for line in lines) + "\n")
+    (row,) = results.read_rows(str(path))
+    assert (row["sensing"], row["sensing_options"], row["obs_layout"], row["n_neighbours"]) == ("ideal", "", 1, 0)

@@ -1,5 +1,6 @@
 """The strict policy loader: the shipped files load, and every tampered file is refused with a ValueError
-naming the field (never a KeyError, never a silent fallback, never a large allocation)."""
+naming the field (never a KeyError, never a silent fallback, never a large allocation); a policy runs only in
+an env of its own observation layout, and under its training sensing unless a mismatch is allowed."""
 
 from __future__ import annotations
 
@@ -13,8 +14,13 @@ import numpy as np
 import pytest
 from numpy.lib import format as npf
 
-from agents.policy import MAX_TOTAL_BYTES, NumpyPolicy
+from agents.policy import FORMAT, MAX_TOTAL_BYTES, NumpyPolicy
+from agents.sensing_options import to_json
 from auvform_env.config import EnvConfig
+from auvform_env.perceive import ObsLayout
+from auvform_env.sensing import SensingSpec
+
+V1 = dict(obs_layout=1)  # the shipped policies' env: the 15 floats of release 0.1
 
 POLICY_DIR = os.path.join(os.path.dirname(__file__), "..", "agents", "policies")
 SHIPPED = [os.path.join(POLICY_DIR, f) for f in ("ppo_velocity.npz", "residual_velocity.npz")]
@@ -39,11 +45,17 @@ def _write(tmp_path, arrays, meta, name="p.npz"):
 
 @pytest.mark.parametrize("path", SHIPPED, ids=os.path.basename)
 def test_shipped_policies_load_strictly(path):
-    pol = NumpyPolicy.load(path, config=EnvConfig())
+    """The shipped files predate layout 2 (no n_neighbours, no sensing): layout 1, trained under ideal sensing."""
+    _, meta = _arrays(path)
+    assert "n_neighbours" not in meta and "sensing" not in meta and meta["obs_layout_version"] == 1
+    pol = NumpyPolicy.load(path, config=EnvConfig(**V1))
     assert [w.shape for w, _ in pol.weights] == [(64, 15), (64, 64)]
-    pol.check_compatible(EnvConfig(limits="none"))
+    assert pol.layout == ObsLayout(1, 0) and pol.layout.dim == 15 and pol.sensing == SensingSpec()
+    pol.check_compatible(EnvConfig(limits="none", **V1))
     a = pol.act(np.zeros((2, 15), np.float32))
     assert a.shape == (2, 3) and np.all(np.isfinite(a))
+    with pytest.raises(ValueError, match=r"takes observations of layout 1 \(15 floats\), got shape \(2, 37\)"):
+        pol.act(np.zeros((2, 37), np.float32))
 
 
 def _drop(*keys):
@@ -125,7 +137,19 @@ TAMPERED = {
     "obs_var wrong size": (_set_array("obs_var", lambda x: x[:10]), "'obs_var'"),
     "obs_clip not a scalar": (_set_array("obs_clip", lambda x: np.array([10.0, 10.0])), "'obs_clip'"),
     "format": (_set_meta("format", "other/1"), "format"),
-    "layout version": (_set_meta("obs_layout_version", 2), "observation layout 2"),
+    "layout version": (_set_meta("obs_layout_version", 2), "obs_dim is 15, but observation layout 2 with 0 neighbours"),
+    "unknown layout version": (_set_meta("obs_layout_version", 3), "obs_layout_version is 3, an unknown observation"),
+    "neighbours on layout 1": (_set_meta("n_neighbours", 3), "n_neighbours is 3, but observation layout 1 has no"),
+    "negative neighbours": (_set_meta("n_neighbours", -1), "n_neighbours must be an int in"),
+    "neighbours not an int": (_set_meta("n_neighbours", 3.0), "n_neighbours must be an int in"),
+    "obs_names of another layout": (_set_meta("obs_names", ["e_x"] * 15),
+                                    "obs_names do not match observation layout 1"),
+    "unknown sensing mode": (_set_meta("sensing", "sonar"), "meta sensing: .*sonar"),
+    "sensing not a record": (_set_meta("sensing", 3), "meta sensing must be one of"),
+    "bad sensing parameter": (_set_meta("sensing", {"mode": "scanner", "scanner": {"rate_hz": -5.0}}),
+                              "meta sensing: .*rate_hz"),
+    "unknown sensing field": (_set_meta("sensing", {"mode": "acoustic", "acoustic": {"delay": 1.0}}),
+                              "meta sensing: .*delay"),
     "layout version not an int": (_set_meta("obs_layout_version", "1"), "obs_layout_version"),
     "obs_dim": (_set_meta("obs_dim", 14), "obs_dim"),
     "unknown action_mode": (_set_meta("action_mode", "torque"), "action_mode"),
@@ -152,10 +176,10 @@ def test_tampered_file_refused(case, tmp_path):
 @pytest.mark.parametrize(
     "field,meta_value,config,pattern",
     [
-        ("action_mode", "force", EnvConfig(), "action_mode is 'force' but the env's is 'velocity'"),
-        ("control_dt", 0.05, EnvConfig(), "control_dt is 0.05 but the env's is 0.02"),
-        ("action_mode", "velocity", EnvConfig(action_mode="force"), "'velocity' but the env's is 'force'"),
-        ("control_dt", 0.02, EnvConfig(control_dt=0.01), "control_dt is 0.02 but the env's is 0.01"),
+        ("action_mode", "force", EnvConfig(**V1), "action_mode is 'force' but the env's is 'velocity'"),
+        ("control_dt", 0.05, EnvConfig(**V1), "control_dt is 0.05 but the env's is 0.02"),
+        ("action_mode", "velocity", EnvConfig(action_mode="force", **V1), "'velocity' but the env's is 'force'"),
+        ("control_dt", 0.02, EnvConfig(control_dt=0.01, **V1), "control_dt is 0.02 but the env's is 0.01"),
     ],
 )
 def test_metadata_checked_against_the_env(field, meta_value, config, pattern, tmp_path):
@@ -234,3 +258,90 @@ def test_no_tampered_file_loads(tmp_path):
         except ValueError:
             pass
     assert loaded == []
+
+
+# ----------------------------------------------------------------------------- layouts and sensing
+
+
+def _synthetic(tmp_path, layout, sensing="ideal", name="syn.npz"):
+    """A well-formed policy file for ``layout`` trained under ``sensing`` (random weights)."""
+    rng = np.random.default_rng(0)
+    d = layout.dim
+    arrays = {"W0": rng.normal(0, 0.3, (16, d)), "b0": np.zeros(16), "W_out": rng.normal(0, 0.3, (3, 16)),
+              "b_out": np.zeros(3), "obs_mean": np.zeros(d), "obs_var": np.ones(d), "obs_clip": np.array(10.0),
+              "obs_eps": np.array(1e-8)}  # fmt: skip
+    meta = {"format": FORMAT, **layout.describe(), "sensing": to_json(SensingSpec.from_options(sensing)),
+            "action_mode": "velocity", "control_dt": 0.02, "activations": ["Tanh"]}  # fmt: skip
+    return _write(tmp_path, arrays, meta, name)
+
+
+def _one_line(exc):
+    assert "\n" not in str(exc.value)
+    return str(exc.value)
+
+
+def test_layout_mismatch_refused_naming_both_and_the_fix(tmp_path):
+    with pytest.raises(ValueError) as exc:  # a layout-1 file (the shipped PPO) on the default layout-2 env
+        NumpyPolicy.load(PPO, config=EnvConfig())
+    msg = _one_line(exc)
+    assert "reads observation layout 1 (15 floats) but the env's is layout 2 with 3 neighbours (37 floats)" in msg
+    assert "build the env with obs_layout=1" in msg and "retrain" in msg
+    k3 = _synthetic(tmp_path, ObsLayout(2, 3))
+    with pytest.raises(ValueError) as exc:  # K = 3 on a K = 8 env
+        NumpyPolicy.load(k3, config=EnvConfig(n_neighbours=8))
+    msg = _one_line(exc)
+    assert "layout 2 with 3 neighbours (37 floats) but the env's is layout 2 with 8 neighbours (67 floats)" in msg
+    assert "obs_layout=2, n_neighbours=3" in msg
+    with pytest.raises(ValueError, match="the env's is layout 1 \\(15 floats\\)"):
+        NumpyPolicy.load(k3, config=EnvConfig(obs_layout=1))
+    pol = NumpyPolicy.load(k3, config=EnvConfig(n_neighbours=3))
+    assert pol.layout == ObsLayout(2, 3) and pol.act(np.zeros((4, 37), np.float32)).shape == (4, 3)
+    with pytest.raises(ValueError, match="37 floats"):
+        pol.act(np.zeros((4, 67), np.float32))
+
+
+def test_sensing_mismatch_refused_unless_allowed(tmp_path):
+    ideal = _synthetic(tmp_path, ObsLayout(2, 3), "ideal", "ideal.npz")
+    with pytest.raises(ValueError) as exc:
+        NumpyPolicy.load(ideal, config=EnvConfig(sensing="scanner"))
+    msg = _one_line(exc)
+    assert "trained under sensing ideal but the env's sensing is scanner" in msg
+    assert "allow_sensing_mismatch=True" in msg
+    pol = NumpyPolicy.load(ideal, config=EnvConfig(sensing="scanner"), allow_sensing_mismatch=True)
+    assert pol.sensing.mode == "ideal" and pol.config.sensing.mode == "scanner"
+    # parameters count where the mode uses them ...
+    scanner = _synthetic(tmp_path, ObsLayout(2, 3), "scanner", "scanner.npz")
+    noisy = EnvConfig(sensing={"mode": "scanner", "scanner": {"sigma_range_m": 0.2}})
+    with pytest.raises(
+        ValueError, match=r"sensing scanner but the env's sensing is scanner \(scanner.sigma_range_m=0.2\)"
+    ):
+        NumpyPolicy.load(scanner, config=noisy)
+    NumpyPolicy.load(scanner, config=EnvConfig(sensing="scanner"))
+    # ... and only there (ideal ignores the modem's parameters; the neighbour count is the layout's)
+    NumpyPolicy.load(ideal, config=EnvConfig(sensing={"mode": "ideal", "acoustic": {"loss": 0.3}}))
+    k1 = _synthetic(tmp_path, ObsLayout(2, 1), "scanner", "k1.npz")
+    NumpyPolicy.load(k1, config=EnvConfig(sensing="scanner", n_neighbours=1))
+
+
+def test_sensing_record_round_trips(tmp_path):
+    spec = SensingSpec.from_options({"mode": "scanner+acoustic", "scanner": {"rate_hz": 2.0},
+                                     "acoustic": {"burst": True, "loss": 0.2, "latency_s": 1.5}})  # fmt: skip
+    path = _synthetic(tmp_path, ObsLayout(2, 3), spec)
+    _, meta = _arrays(path)
+    assert meta["sensing"]["acoustic"]["burst"]["p_good_to_bad"] == pytest.approx(0.2 * 0.2 / 0.3)
+    pol = NumpyPolicy.load(path)
+    assert pol.sensing == SensingSpec.from_options(meta["sensing"])
+    assert pol.sensing.acoustic == spec.acoustic and pol.sensing.scanner.rate_hz == 2.0
+    NumpyPolicy.load(path, config=EnvConfig(sensing=spec))  # the same sensing: no mismatch
+
+
+def test_residual_baseline_follows_the_env_it_is_bound_to():
+    res = SHIPPED[1]
+    pol = NumpyPolicy.load(res)
+    assert pol.residual and pol._baseline.config.layout == ObsLayout(1, 0)
+    assert pol._baseline.config.sensing.mode == "ideal"
+    env = EnvConfig(sensing="acoustic", **V1)
+    pol = NumpyPolicy.load(res, config=env, allow_sensing_mismatch=True)
+    assert pol._baseline.config is env  # the Lyapunov part knows what the env measures
+    a = pol.act(np.zeros((3, 15), np.float32))
+    assert a.shape == (3, 3) and np.all(np.isfinite(a))

@@ -51,6 +51,10 @@ USER_ERRORS = {
     "scenario and scenario file": (["--scenario", "F1", "--scenario-file", "x.toml"], "not both"),
     "zero action repeat": (["--action-repeat", "0"], "action_repeat must be an int >= 1"),
     "bad net arch": (["--net-arch", "64,x"], "--net-arch: expected comma-separated integers"),
+    "unknown layout": (["--obs-layout", "3"], r"obs_layout must be one of \[1, 2\], got 3"),
+    "too many neighbours": (["--n-neighbours", "65"], r"n_neighbours must be an int in \[0, 64\], got 65"),
+    "fractional neighbours": (["--n-neighbours", "1.5"], "--n-neighbours: expected an integer"),
+    "unknown sensing": (["--sensing", "sonar"], "sensing must be one of ideal, scanner, acoustic"),
 }
 
 
@@ -67,6 +71,51 @@ def test_user_error_is_one_line_exit_2(case, tmp_path, capsys):
 
     assert re.search(pattern, lines[0]), lines[0]
     assert not out.exists()  # checked before any work starts
+
+
+def test_init_from_another_layout_refused(tmp_path, capsys):
+    src = tmp_path / "v1run"
+    src.mkdir()
+    (src / "config.json").write_text(json.dumps(tr.TrainConfig(obs_layout=1).to_json()))
+    (src / "model.zip").write_text("x")
+    (src / "vecnormalize.pkl").write_text("x")
+    rc, _, err = _run_cli(["--init-from", str(src), "--out", str(tmp_path / "run")], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "was trained with --obs-layout 1, this run has --obs-layout 2 --n-neighbours 3" in err
+    assert not (tmp_path / "run").exists()
+    # a run of release 0.1 (its config.json has no obs_layout) was layout 1
+    old = tr.TrainConfig.from_json({k: v for k, v in tr.TrainConfig().to_json().items()
+                                    if k not in ("obs_layout", "n_neighbours", "sensing")})  # fmt: skip
+    assert (old.obs_layout, old.n_neighbours, old.sensing) == (1, 0, "ideal")
+
+
+def test_train_under_sensing_then_evaluate_loads_the_policy(tmp_path, capsys):
+    """`auvform train --sensing acoustic --n-neighbours 1` exports a policy recording both; `auvform evaluate` runs
+    it on its layout, under its sensing or (recorded) another."""
+    from agents.cli import main
+    from agents.results import read_meta, read_rows
+
+    out = tmp_path / "run"
+    rc = main(["train", *TINY_ARGS, "--sensing", "acoustic", "--n-neighbours", "1", "--total-timesteps", "128",
+               "--out", str(out)])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    cfg = json.load(open(out / "config.json"))
+    assert (cfg["obs_layout"], cfg["n_neighbours"], cfg["sensing"]) == (2, 1, "acoustic")
+    mine = f"mine={out / 'policy.npz'}"
+    for sensing, expect_opts in (("acoustic", []), ("ideal", []), ("acoustic", ["acoustic.loss=0.3"])):
+        ev_out = tmp_path / f"ev_{sensing}_{len(expect_opts)}"
+        extra = [a for o in expect_opts for a in ("--sensing-option", o)]
+        rc = main(["evaluate", "--controllers", f"lyapunov-3in,{mine}", "--scenarios", "F1", "--seeds", "0",
+                   "--duration", "1", "--sensing", sensing, *extra, "--out", str(ev_out)])  # fmt: skip
+        assert rc == 0, capsys.readouterr().err
+        rows = read_rows(str(ev_out / "episodes.csv"))
+        assert [(r["controller"], r["obs_layout"], r["n_neighbours"]) for r in rows] == [
+            ("lyapunov-3in", 2, 3), ("mine", 2, 1)]  # fmt: skip
+        assert rows[1]["trained_sensing"] == "acoustic" and rows[1]["sensing"] == sensing
+        pol = read_meta(str(ev_out))["policies"]["mine"]
+        assert pol["n_neighbours"] == 1 and pol["obs_dim"] == 25
+        assert pol["sensing_mismatch"] == (sensing != "acoustic" or bool(expect_opts))
+    capsys.readouterr()
 
 
 def test_debug_shows_the_traceback(tmp_path):
