@@ -54,15 +54,16 @@ EASY = {"offset_range": [0.3, 1.0], "leader_offset_range": [0.0, 0.3], "disturba
 
 
 def test_short_ppo_holds_the_formation(tmp_path):
-    """A ~20 s PPO run on one follower starting 0.3-1 m from its slot (random paths and slots, no disturbances,
+    """A ~15 s PPO run on one follower starting 0.3-1 m from its slot (random paths and slots, no disturbances,
     6 s episodes) holds the slot: steady RMS |e_xy| over the last third, on 16 held-out scenarios.
 
-    Measured on seed 0 with the default observation (layout 2, 37 floats): mean 0.62 m, worst 1.67 m (layout 1,
-    15 floats: 0.58 / 1.43 m; seed 1: 1.40 / 2.40 m); zero or random actions drift to 6.8 m (some lose the
-    formation), the three-input law 0.04 m.
+    Measured with the default observation (layout 2, 37 floats), 100 k decisions, seed 0: mean 0.49 m, worst
+    1.33 m (seed 1: 0.52 / 1.24 m, on the random family with feasible slot speeds); 60 k decisions, as with
+    layout 1 before, are not enough on that family (0.94 / 2.04 m). Zero or random actions drift to 6.8 m (some
+    lose the formation), the three-input law 0.04 m.
     """
     cfg = TrainConfig(scenario="random", n_followers=1, random_options=EASY, duration=6.0, num_scenarios=16,
-                      total_timesteps=60_000, n_steps=40, batch_size=640, n_epochs=10, gamma=0.95, action_repeat=5,
+                      total_timesteps=100_000, n_steps=40, batch_size=640, n_epochs=10, gamma=0.95, action_repeat=5,
                       reward_scale=0.01, log_std_init=-1.0, learning_rate=1e-3, eval_every=0, eval_f1=False,
                       checkpoint_every=0, seed=0, out_dir=str(tmp_path / "ppo"), eval_seeds=(3,))  # fmt: skip
     run = train(cfg)
