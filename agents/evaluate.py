@@ -97,6 +97,29 @@ def load_policy(path: str, config, name: str | None = None):
     return pol.bind(cfg)
 
 
+FILTER_SUFFIX = "+cbf"
+
+
+class Filtered:
+    """A follower brain run under the env's CBF safety filter (``NAME+cbf``; :mod:`auvform_env.safety`): the
+    brain acts as ever, the env filters its velocity commands. Everything else is the brain's."""
+
+    safety_filter = "cbf"
+
+    def __init__(self, brain, name: str):
+        self.brain = brain
+        self.name = name
+
+    def __getattr__(self, key):
+        return getattr(self.brain, key)
+
+    def reset(self, seed=None):
+        return self.brain.reset(seed)
+
+    def act(self, obs):
+        return self.brain.act(obs)
+
+
 def make_controller(name: str, config, policy_dir: str | None = None):
     """A follower brain by name: 'lyapunov' (paper law), 'lyapunov-3in', 'ppo', 'residual' or 'NAME=FILE.npz'.
 
@@ -105,6 +128,13 @@ def make_controller(name: str, config, policy_dir: str | None = None):
     """
     from baselines.brains import LyapunovFollower
 
+    if "=" not in name and name.endswith(FILTER_SUFFIX) or "=" in name and name.split("=", 1)[0].endswith(
+            FILTER_SUFFIX):  # fmt: skip
+        label = name.split("=", 1)[0]
+        base = name.replace(FILTER_SUFFIX, "", 1)
+        if config.action_mode != "velocity":
+            raise ValueError(f"controller {name!r}: the CBF filter needs action_mode='velocity'")
+        return Filtered(make_controller(base, config, policy_dir), label)
     if "=" in name:
         label, path = name.split("=", 1)
         return load_policy(path, config, name=label)
@@ -117,7 +147,8 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         if not os.path.exists(path):
             raise FileNotFoundError(f"no shipped policy for {name!r}: {path} (train one with python -m agents.train)")
         return load_policy(path, config, name=name)
-    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz")
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz, "
+                     f"each optionally with {FILTER_SUFFIX} (the CBF safety filter)")
 
 
 LIMIT_CHOICES = ("none", "realistic")
@@ -284,7 +315,7 @@ def true_errors(batch, b: int = 0) -> np.ndarray:
 
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
                 duration: float | None = None, name: str | None = None, obs_layout: int | None = None,
-                n_neighbours: int | None = None, sensing="ideal"):  # fmt: skip
+                n_neighbours: int | None = None, sensing="ideal", filter_neighbours: int = 3):  # fmt: skip
     """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
 
     The env: ``limits``, ``action_mode``, ``sensing`` and the observation layout ``obs_layout`` /
@@ -292,7 +323,9 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     another layout than the env's is refused (ValueError), rather than fed the wrong floats.
     The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
     forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
-    controller and are never read back.
+    controller and are never read back. A controller with ``safety_filter = "cbf"`` (:class:`Filtered`) runs in
+    an env with the CBF filter on, which perceives ``filter_neighbours`` neighbours when the controller's own
+    layout has none.
     """
     from auvform_env.formation import formation_lyapunov
     from auvform_env.parallel_env import parallel_env
@@ -309,6 +342,11 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
                          f"layout {layout.version} with {layout.n_neighbours}")  # fmt: skip
     opts = {"limits": limits, "action_mode": action_mode, "obs_layout": layout.version,
             "n_neighbours": layout.n_neighbours, "sensing": sensing}  # fmt: skip
+    filt = getattr(controller, "safety_filter", "none")
+    if filt != "none":
+        opts["safety_filter"] = filt
+        if layout.version == 1:
+            opts["n_neighbours"] = int(filter_neighbours)
     if duration is not None and scenario == "random":
         opts["duration"] = float(duration)
     env = parallel_env(scenario, **opts)
@@ -322,6 +360,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     ts, poses, vels, cmds, forces, errs, lyap, refs = [], [], [], [], [], [], [], []
     ret = np.zeros(N)
     flags = {"collision": False, "formation_lost": False, "numerical_error": False}
+    cost = n_filtered = corr = 0.0
     truncated = False
     steps = 0
     path = batch.scenarios[0].path
@@ -350,6 +389,10 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         ret += [rew[a] for a in agents]
         for k in flags:
             flags[k] |= any(info[a][k] for a in agents)
+        for a in agents:
+            cost += info[a]["cost"]
+            n_filtered += info[a]["filter_active"]
+            corr += info[a]["filter_correction"]
         truncated = all(trunc.values())
         steps += 1
     traj = Trajectory(
@@ -361,7 +404,8 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         diverged_time=float(batch.t[0]) if flags["numerical_error"] else None,
     )  # fmt: skip
     ep = {"return_per_follower": ret.tolist(), "steps": steps, "truncated": truncated,
-          "duration_s": float(batch.scenarios[0].duration), **flags}  # fmt: skip
+          "duration_s": float(batch.scenarios[0].duration), "safety_filter": filt, "episode_cost": float(cost),
+          "filter_steps": int(n_filtered), "filter_correction_sum": float(corr), "n_followers": N, **flags}  # fmt: skip
     env.close()
     return traj, ep
 
@@ -394,6 +438,11 @@ def score_trajectory(traj, episode: dict) -> dict:
         "formation_lost": bool(episode["formation_lost"]),
         "numerical_error": bool(episode["numerical_error"]),
         "terminated_early": not full,
+        "safety_filter": episode.get("safety_filter", "none"),
+        "episode_cost": episode.get("episode_cost", math.nan),
+        "cost_rate": episode.get("episode_cost", math.nan) / max(1, episode["steps"] * episode.get("n_followers", 1)),
+        "filter_rate": episode.get("filter_steps", 0) / max(1, episode["steps"] * episode.get("n_followers", 1)),
+        "filter_correction_mps": episode.get("filter_correction_sum", 0.0) / max(1, episode.get("filter_steps", 0)),
     }
     for k, ax in enumerate("uvr"):
         row[f"peak_force_{ax}"] = fmax("peak_force", k)
@@ -473,7 +522,8 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                 lay, trained = env_of[label]
                 t0 = time.perf_counter()
                 traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label,
-                                       obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=spec)  # fmt: skip
+                                       obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=spec,
+                                       filter_neighbours=cfg.n_neighbours or 3)  # fmt: skip
                 row = {"controller": label, "scenario": sp.label, "seed": seed, "limits": sp.limits,
                        "action_mode": action_mode, **sensed, "obs_layout": lay.version,
                        "n_neighbours": lay.n_neighbours, "trained_sensing": trained.mode if trained else "",

@@ -90,7 +90,7 @@ def _run_batch(batch, steps, seed, policy_seed=0):
     rec = [obs]
     ends = 0
     for _ in range(steps):
-        obs, rew, term, trunc, info = batch.step(act(obs.reshape(-1, 15)).reshape(B, N, 3))
+        obs, rew, term, trunc, info = batch.step(act(obs.reshape(-1, batch.layout.dim)).reshape(B, N, 3))
         rec += [obs, rew, term, trunc, info["U2"], info["position_error"]]
         ended = term | trunc
         if ended.any():
