@@ -88,6 +88,9 @@ class TrainConfig:
     sensing: str = "ideal"
     """what the followers sense of the leader: ideal, scanner, acoustic or scanner+acoustic (auvform_env.sensing,
     default parameters; the Python API also takes a dict of SensingSpec options)"""
+    safety_filter: str = "none"
+    """'none' or 'cbf': train under the env's CBF safety filter (auvform_env.safety; velocity mode), so the
+    policy learns with the filter in the loop; evaluate it as NAME+cbf"""
     duration: float | None = None
     """episode length override (s); None keeps the scenario's (random family: 30 s)"""
     action_repeat: int = 5
@@ -175,6 +178,10 @@ class TrainConfig:
         k = self.n_neighbours
         if not (isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= MAX_NEIGHBOURS):
             raise ValueError(f"n_neighbours must be an int in [0, {MAX_NEIGHBOURS}], got {k!r}")
+        if self.safety_filter not in ("none", "cbf"):
+            raise ValueError(f"safety_filter must be one of none, cbf, got {self.safety_filter!r}")
+        if self.safety_filter == "cbf" and self.action_mode != "velocity":
+            raise ValueError("safety_filter cbf needs action_mode velocity")
         if isinstance(self.sensing, str):
             if self.sensing not in MODES:
                 raise ValueError(f"sensing must be one of {', '.join(MODES)}, got {self.sensing!r}")
@@ -242,8 +249,9 @@ class TrainConfig:
             duration=self.duration,
             single=self.single,
             obs_layout=self.obs_layout,
-            n_neighbours=self.n_neighbours,
+            n_neighbours=self.n_neighbours if self.obs_layout == 2 or self.safety_filter == "none" else 3,
             sensing=self.sensing,
+            safety_filter=self.safety_filter,
             **kw,
         )
 
