@@ -205,6 +205,14 @@ class AcousticParams:
         equal ``loss`` (:meth:`SensingSpec.from_options` fills ``loss`` from it, or builds the channel from
         ``loss`` when given ``burst=True``).
 
+    sync_at_start: with True every follower starts the episode holding the leader's state at the reset time
+        (age 0), as if synchronised at the surface before the dive. Off by default: a follower knows nothing
+        of the leader until the first message arrives (~1 s). Neither start saves the three-input law under
+        "acoustic" alone on F1/F4 (measured, seeds 0-5, realistic limits: collisions in 5/6 and 6/6 seeds
+        without the sync, 5/6 and 6/6 with it; on F4 the sync makes it worse, collisions at 0.9 s instead
+        of 4.5 s, because the followers ahead of the leader wait at the rest pose the sync gave them while
+        the leader accelerates into them).
+
     Delay: a message sent at t_s to a follower at (true) range d is delivered at the first control step
     t >= t_s + d / sound_speed + packet_s + latency_s; the range is taken at the send time (at 1500 m/s the
     vehicles move millimetres meanwhile). The message holds the leader's true state at t_s (no navigation error).
@@ -217,6 +225,7 @@ class AcousticParams:
     max_range_m: float = 3000.0
     loss: float = 0.1
     burst: GilbertElliott | None = None
+    sync_at_start: bool = False
 
     def __post_init__(self):
         _number(self, "packet_s", "s", lo=0.0)
@@ -228,6 +237,9 @@ class AcousticParams:
         _number(self, "sound_speed", "m/s", lo=0.0, lo_open=True)
         _number(self, "max_range_m", "m", lo=0.0, lo_open=True)
         _number(self, "loss", "probability", lo=0.0, hi=1.0)
+        if not isinstance(self.sync_at_start, (bool, np.bool_)):
+            raise ValueError(f"AcousticParams.sync_at_start must be True or False, got {self.sync_at_start!r}")
+        object.__setattr__(self, "sync_at_start", bool(self.sync_at_start))
         if self.burst is not None:
             if not isinstance(self.burst, GilbertElliott):
                 raise ValueError(f"AcousticParams.burst must be None or a GilbertElliott, got {self.burst!r}")
@@ -323,6 +335,7 @@ class SensingRec(NamedTuple):
     loss_bad: float
     loss_good: float
     pi_bad: float
+    sync: bool  # a message of the leader's state at reset, held from the start
 
 
 def sensing_rec(spec: SensingSpec) -> SensingRec:
@@ -332,7 +345,7 @@ def sensing_rec(spec: SensingSpec) -> SensingRec:
                       s.max_range_m, 0.5 * s.fov_rad, 1.0 / s.rate_hz, spec.acoustic_on, a.msg_period_s,
                       a.packet_s + a.latency_s,
                       a.sound_speed, a.max_range_m, a.loss, a.burst is not None, ge.p_good_to_bad, ge.p_bad_to_good,
-                      ge.loss_in_bad, ge.loss_in_good, ge.pi_bad)  # fmt: skip
+                      ge.loss_in_bad, ge.loss_in_good, ge.pi_bad, a.sync_at_start)  # fmt: skip
 
 
 class SensingState(NamedTuple):
@@ -481,6 +494,12 @@ def _run_envs(envs, lo, hi, t, y, reset, P, st, nz, out):
                     out.nbr_id[b, j, k] = -1
                     for q in range(5):
                         out.nbr[b, j, k, q] = 0.0
+            if P.ac_on and P.sync:  # the launch sync: the leader's state at reset, age 0 (not a broadcast)
+                for j in range(n):
+                    out.have_msg[b, j] = True
+                    out.msg_sent_t[b, j] = tb
+                    for q in range(6):
+                        out.msg[b, j, q] = y[b, q]
             if P.ac_on and P.burst_on:  # stationary initial channel states
                 row = nz.msg_cur[b]
                 nz.msg_cur[b] = row + 1

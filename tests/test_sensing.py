@@ -20,7 +20,9 @@ DT = 0.02
 
 
 def make(mode, B, N, scanner=None, acoustic=None, seed=0, block=16, dt=DT):
-    spec = SensingSpec.from_options({"mode": mode, "scanner": scanner or {}, "acoustic": acoustic or {}})
+    """Sensors of B envs (the modem without its launch sync, the default, unless asked)."""
+    acoustic = acoustic or {}
+    spec = SensingSpec.from_options({"mode": mode, "scanner": scanner or {}, "acoustic": acoustic})
     s = Sensing(spec, B, N, dt, block=block)
     ss = np.random.SeedSequence(seed)
     s.seed([np.random.default_rng(c) for c in ss.spawn(B)])
@@ -431,3 +433,16 @@ def test_from_options_forms():
     )
     assert SensingSpec.from_options({"acoustic": {"burst": False}}).acoustic.burst is None
     assert SensingSpec.from_options(sp) is sp
+
+
+def test_launch_sync_holds_the_leader_state_at_reset():
+    s = make("acoustic", 2, 3, acoustic={"sync_at_start": True})
+    y = moving(2, 3, 0)
+    t = np.full(2, 4.0)
+    s.reset(t, y)
+    assert s.out.have_msg.all() and np.all(s.out.msg_sent_t == 4.0) and np.all(s.out.msg_age == 0.0)
+    assert np.array_equal(s.out.msg, np.broadcast_to(y[:, None, :6], (2, 3, 6)))
+    assert np.all(s.state.n_recv == 0)  # not a broadcast: the counters count the modem's messages only
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match=r"AcousticParams\.sync_at_start"):
+            AcousticParams(sync_at_start=bad)
