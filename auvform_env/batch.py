@@ -10,6 +10,8 @@ reach the kernels through one packing (:mod:`auvform_env.pack`).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ._jit import get_num_threads, kernel
@@ -21,7 +23,7 @@ from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
 from .perceive import MODE_CODES, ObsLayout, perceive, perception_buffers
 from .random_family import random_scenario
-from .safety import filter_commands, safety_rec
+from .safety import filter_commands, filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
 from .sensing import Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -90,13 +92,19 @@ class FormationBatch:
         self.packer = WorldPacker(B, N)
         self.seen = observed_buffers(B, N)  # observation + true errors of the current state
         self.layout = config.layout
-        self.sensing = Sensing(config.sensing, B, N, config.control_dt)
-        self._sense_mode = MODE_CODES[config.sensing.mode]
         self._filter_on = config.safety_filter == "cbf"
+        k_obs = config.n_neighbours if self.layout.version == 2 else 0
+        # the filter perceives every other vehicle (the observation's K nearest are the first K of them): a
+        # vehicle closing in fast from beyond the K nearest must be seen before it is among them
+        k_p = max(k_obs, N) if self._filter_on else k_obs
+        spec = config.sensing
+        if spec.scanner.n_neighbours != k_p:
+            spec = dataclasses.replace(spec, scanner=dataclasses.replace(spec.scanner, n_neighbours=k_p))
+        self.sensing = Sensing(spec, B, N, config.control_dt)
+        self._sense_mode = MODE_CODES[config.sensing.mode]
         # layout 1 under ideal sensing without the filter is observe()'s table itself; everything else goes
         # through perceive(), whose buffer is layout 2 with the neighbours the observation or the filter needs
         self._perceived = self.layout.version == 2 or self.sensing.active or self._filter_on
-        k_p = config.n_neighbours if (self.layout.version == 2 or self._filter_on) else 0
         self.perceived = perception_buffers(B, N, k_p)
         sc = config.sensing.scanner
         self._nb_geom = (float(sc.max_range_m), 0.5 * float(sc.fov_rad))
@@ -106,6 +114,10 @@ class FormationBatch:
         self.filter_active = np.zeros((B, N), dtype=bool)
         self.filter_correction = np.zeros((B, N))
         self.filter_infeasible = np.zeros((B, N), dtype=bool)
+        self.filter_memory = filter_state(B if self._filter_on else 0, N)
+        # neighbour accelerations are estimated from consecutive perceived velocities when those are current
+        # (exact neighbours: ideal and acoustic modes); the scanner's held, differenced ones are too coarse
+        self._estimate_acc = not config.sensing.scanner_on
         self.aux = np.zeros((B, N + 1, N_AUX))
         self.done = np.ones(B, dtype=bool)
         self.scenarios: list = [None] * B
@@ -126,9 +138,7 @@ class FormationBatch:
         """(B, N, D) the current observation of ``layout`` (a view of the kernels' buffer)."""
         if not self._perceived:
             return self.seen.obs
-        if self.layout.version == 1:
-            return self.perceived.obs[:, :, :OBS_DIM]
-        return self.perceived.obs
+        return self.perceived.obs[:, :, : self.layout.dim]
 
     @property
     def errors(self):
@@ -213,6 +223,8 @@ class FormationBatch:
                 self.max_steps[b] = min(self.max_steps[b], int(self.step_limit))
             self.packer.pack_env(b, s, s.duration + margin)
         self.done[idx] = False
+        if self._filter_on:
+            self.filter_memory.t[idx] = -np.inf
         if self.gains is None:
             s0 = self.scenarios[0]
             self.gains = gains_rec(s0.gains, self.config.rmap, self.config.leader_recovery)
@@ -246,7 +258,8 @@ class FormationBatch:
         if not prepare_actions(a, self._scale, u_in, clipped):
             raise ValueError("actions must be finite (got NaN or inf)")
         if self._filter_on:
-            filter_commands(u_in, self.y, self.perceived.obs, self.safety, self.plant, self.filter_active,
+            filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
+                            self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
                             self.filter_correction, self.filter_infeasible)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1

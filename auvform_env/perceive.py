@@ -142,6 +142,7 @@ class Perception(NamedTuple):
     pv_id: np.ndarray  # (B, N, L) the scan before: ids
     pv_p: np.ndarray  # (B, N, L, 2) and positions
     best: np.ndarray  # (B, N, K + 1, 2) scratch: (range, index) of the K nearest so far
+    nb_id: np.ndarray  # (B, N, K) int64 vehicle in each neighbour slot: 0 the leader, 1 + m follower m, -1 none
 
 
 def perception_buffers(B: int, N: int, K: int) -> Perception:
@@ -151,7 +152,7 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
     return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N), z(B, N),
                       np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
                       z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
-                      z(B, N, K + 1, 2))  # fmt: skip
+                      z(B, N, K + 1, 2), np.full((B, N, K), -1, dtype=np.int64))  # fmt: skip
 
 
 @inlined
@@ -258,6 +259,7 @@ def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo,
             # ------------------------------------------------ the neighbour block
             for k in range(K):
                 q = NB0 + NBW * k
+                ps.nb_id[b, j, k] = -1
                 for f in range(NBW):
                     ob[q + f] = 0.0
             if K > 0 and not scan_on:
@@ -290,6 +292,7 @@ def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo,
                     vxk = ck * y[b, p + 3] - sk * y[b, p + 4]
                     vyk = sk * y[b, p + 3] + ck * y[b, p + 4]
                     _write_neighbour(ob, k, y[b, p] - xj, y[b, p + 1] - yj, vxk - vxj, vyk - vyj, cj, sj, m < 0)
+                    ps.nb_id[b, j, k] = m + 1
             elif K > 0:
                 if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
                     for m in range(L):
@@ -335,6 +338,7 @@ def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo,
                     if pick < 0:
                         break
                     ps.best[b, j, k, 1] = pick
+                    ps.nb_id[b, j, k] = ps.sc_id[b, j, pick]
                     vx = ps.sc_v[b, j, pick, 0]
                     vy = ps.sc_v[b, j, pick, 1]
                     known = ps.sc_vok[b, j, pick]

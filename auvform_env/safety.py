@@ -21,7 +21,10 @@ h'' = 2 |w|^2 + 2 d.(a_j - a_i), a_i = nu' + r (-v, u) = K (V_c - nu) + r (-v, u
     2 K1 d_x u_c + 2 K2 d_y v_c <= 2|w|^2 + 2 (K1 d_x u + K2 d_y v) + 2 r (d_x v - d_y u) - 2 |d| a_nb
                                    + (alpha1 + alpha2) h' + alpha1 alpha2 h,
 
-where the neighbour's unknown acceleration enters as its bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
+where a_j is the neighbour's acceleration: for the leader (which brakes hard after its start transient, e.g.
+3.5 -> 1.2 m/s within 0.3 s on F2-five) the difference of its perceived velocity over the last period when the
+neighbour block is current (ideal and acoustic sensing); the rest, and every a_j of another follower or under
+the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The yaw-rate command is left alone (it does not appear at this order).
 
@@ -66,6 +69,7 @@ SAFETY_FILTERS = ("none", "cbf")
 PARALLEL_MIN_ENVS = 64
 MAX_ROWS = 72  # K <= 64 neighbours + 4 box rows (+ slack)
 FEAS_TOL = 1e-9  # a candidate is feasible when every row holds within this (normalised units)
+ACCEL_CLIP = 30.0  # m/s^2: bound on an estimated neighbour acceleration (3x what the force limits allow)
 
 
 @dataclass(frozen=True)
@@ -268,9 +272,11 @@ def solve_qp2(x_nom, A, b, lo, hi):
 
 
 # ---------------------------------------------------------------------------------------------- the filter
-def _filter(u_in, y, nb_obs, rec, plant, active, corr, infeasible, n_chunks):
+def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, corr, infeasible, n_chunks):
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
-    buffers whose neighbour block the followers perceive. active/corr/infeasible: (B, N) outputs."""
+    buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
+    :class:`FilterState` of the neighbour-acceleration estimates (used when ``estimate``); active/corr/
+    infeasible: (B, N) outputs."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
     for c in prange(n_chunks):
@@ -278,10 +284,13 @@ def _filter(u_in, y, nb_obs, rec, plant, active, corr, infeasible, n_chunks):
         bb = np.empty(K + 4)
         best = np.empty(5)
         for b in range(c * B // n_chunks, (c + 1) * B // n_chunks):
+            tb = t[b]
             for j in range(n):
                 o = 6 + 6 * j
-                u, v, r = y[b, o + 3], y[b, o + 4], y[b, o + 5]
+                phi, u, v, r = y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5]
                 n0, n1 = u_in[b, j, 0] / rec.s_u, u_in[b, j, 1] / rec.s_v
+                dphi = phi - st.phi[b, j]
+                cr, sr = math.cos(dphi), math.sin(dphi)
                 m = 0
                 violated = False
                 ob = nb_obs[b, j]
@@ -290,11 +299,28 @@ def _filter(u_in, y, nb_obs, rec, plant, active, corr, infeasible, n_chunks):
                     if ob[q + 5] == 0.0:
                         continue
                     dx, dy, wu, wv = ob[q], ob[q + 1], ob[q + 2], ob[q + 3]
+                    # the leader's acceleration (follower frame), from its velocity a period ago; not the other
+                    # followers': they filter too, and estimating each other's filtered motion closes a one-step
+                    # loop between neighbours that oscillates (measured on F2-2: corrections of 2-4 m/s)
+                    ax = ay = 0.0
+                    vid = nb_id[b, j, k]
+                    if estimate and vid == 0:
+                        vx, vy = wu + u, wv + v  # its earth-frame velocity, in the follower's frame now
+                        if abs(st.t[b, j, vid] - (tb - dt)) <= 1e-9:
+                            px, py = st.vel[b, j, vid, 0], st.vel[b, j, vid, 1]  # in the frame of then
+                            ax = (vx - (cr * px + sr * py)) / dt
+                            ay = (vy - (-sr * px + cr * py)) / dt
+                            an = math.sqrt(ax * ax + ay * ay)
+                            if an > ACCEL_CLIP:
+                                ax, ay = ax * ACCEL_CLIP / an, ay * ACCEL_CLIP / an
+                        st.vel[b, j, vid, 0], st.vel[b, j, vid, 1] = vx, vy
+                        st.t[b, j, vid] = tb
                     dn = math.sqrt(dx * dx + dy * dy)
                     h = dx * dx + dy * dy - rec.dist * rec.dist
                     hd = 2.0 * (dx * wu + dy * wv)
-                    rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v)
-                           + 2.0 * r * (dx * v - dy * u) - 2.0 * dn * rec.a_nb + rec.k1 * hd + rec.k0 * h)  # fmt: skip
+                    rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
+                           + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
+                           - 2.0 * dn * rec.a_nb + rec.k1 * hd + rec.k0 * h)  # fmt: skip
                     a0, a1 = 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v
                     na = math.sqrt(a0 * a0 + a1 * a1)
                     if na <= 0.0:  # on top of each other: no command direction helps
@@ -302,6 +328,7 @@ def _filter(u_in, y, nb_obs, rec, plant, active, corr, infeasible, n_chunks):
                     A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
+                st.phi[b, j] = phi
                 active[b, j] = violated
                 infeasible[b, j] = False
                 corr[b, j] = 0.0
@@ -336,12 +363,26 @@ _filter_serial = kernel(_filter)
 _filter_parallel = parallel_kernel(renamed(_filter, "_filter_parallel"))
 
 
-def filter_commands(u_in, y, nb_obs, rec: SafetyRec, plant, active, corr, infeasible) -> None:
+class FilterState(NamedTuple):
+    """What the filter remembers between periods: each perceived vehicle's velocity (follower frame) and when."""
+
+    vel: np.ndarray  # (B, N, N + 1, 2) by vehicle id (0 the leader, 1 + m follower m)
+    t: np.ndarray  # (B, N, N + 1) time of that velocity (s); -inf: none
+    phi: np.ndarray  # (B, N) the follower's heading then (rad)
+
+
+def filter_state(B: int, N: int) -> FilterState:
+    return FilterState(np.zeros((B, N, N + 1, 2)), np.full((B, N, N + 1), -np.inf), np.zeros((B, N)))
+
+
+def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
+                    infeasible) -> None:  # fmt: skip
     """:func:`_filter` on every env; large batches on every numba thread (same result)."""
     B = u_in.shape[0]
     threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
-    (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, nb_obs, rec, plant, active, corr, infeasible,
-                                                          threads)  # fmt: skip
+    (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), float(dt),
+                                                          rec, plant, active, corr, infeasible, threads)  # fmt: skip
 
 
-__all__ = ["SAFETY_FILTERS", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2", "filter_commands"]
+__all__ = ["SAFETY_FILTERS", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2", "FilterState",
+           "filter_state", "filter_commands"]
