@@ -118,17 +118,20 @@ def test_head_on_barrier_stays_non_negative(limits, offset):
 
 
 def test_filter_is_an_exact_no_op_when_no_constraint_is_active():
-    """Small random commands in F2-1 (followers metres apart): no row is active, and the filtered batch's states
-    equal the unfiltered batch's bit for bit at every step."""
+    """Small random commands of two followers far from each other and from the leader: no row is active, and the
+    filtered batch's states equal the unfiltered batch's bit for bit at every step."""
     from auvform_env.batch import FormationBatch
 
-    batches = [FormationBatch(EnvConfig(scenario="F2-1", limits="realistic", safety_filter=f, lost_bound=1e3), 4)
+    s = get_scenario("F1")
+    x0, y0 = s.leader0[0] + 15.0, s.leader0[1] + 15.0
+    s = s.with_options(followers0=((x0, y0, 0.0, 0.0, 0.0, 0.0), (x0 + 10.0, y0, 0.0, 0.0, 0.0, 0.0)))
+    batches = [FormationBatch(EnvConfig(scenario=s, limits="realistic", safety_filter=f, lost_bound=1e3), 4)
                for f in ("none", "cbf")]  # fmt: skip
     for b in batches:
         b.reset(seed=5)
     rng = np.random.default_rng(0)
     for _ in range(150):
-        a = 0.02 * rng.standard_normal((4, 4, 3))
+        a = 0.05 * rng.standard_normal((4, 2, 3))
         for b in batches:
             _, _, _, _, info = b.step(a.copy())
         assert not info["filter_active"].any()
