@@ -58,9 +58,10 @@ from auvform_env.metrics import trajectory_metrics
 from .results import ROW_FIELDS, read_rows, write_rows  # noqa: F401 - re-exported: the formats live in results
 from .usage import ArgumentParser, UserError, run_cli
 
-CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "residual")
+CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "residual", "residual-safe")
 POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
-SHIPPED = {"ppo": "ppo_{mode}.npz", "residual": "residual_{mode}.npz"}
+SHIPPED = {"ppo": "ppo_{mode}.npz", "residual": "residual_{mode}.npz",
+           "residual-safe": "residual_safe_{mode}.npz"}  # trained under the CBF filter: run it as residual-safe+cbf
 DEFAULT_SCENARIOS = "F1,disturbance,uncertainty"  # evaluate's --scenarios without --scenario-file
 
 
