@@ -279,6 +279,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
     infeasible: (B, N) outputs."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
+    # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
+    # inside a prange body (numba #5872, #7135, #10338; found in perceive.py)
+    s_vel, s_t, s_phi = st.vel, st.t, st.phi
     for c in prange(n_chunks):
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
@@ -289,7 +292,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                 o = 6 + 6 * j
                 phi, u, v, r = y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5]
                 n0, n1 = u_in[b, j, 0] / rec.s_u, u_in[b, j, 1] / rec.s_v
-                dphi = phi - st.phi[b, j]
+                dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
                 m = 0
                 violated = False
@@ -306,15 +309,15 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     vid = nb_id[b, j, k]
                     if estimate and vid == 0:
                         vx, vy = wu + u, wv + v  # its earth-frame velocity, in the follower's frame now
-                        if abs(st.t[b, j, vid] - (tb - dt)) <= 1e-9:
-                            px, py = st.vel[b, j, vid, 0], st.vel[b, j, vid, 1]  # in the frame of then
+                        if abs(s_t[b, j, vid] - (tb - dt)) <= 1e-9:
+                            px, py = s_vel[b, j, vid, 0], s_vel[b, j, vid, 1]  # in the frame of then
                             ax = (vx - (cr * px + sr * py)) / dt
                             ay = (vy - (-sr * px + cr * py)) / dt
                             an = math.sqrt(ax * ax + ay * ay)
                             if an > ACCEL_CLIP:
                                 ax, ay = ax * ACCEL_CLIP / an, ay * ACCEL_CLIP / an
-                        st.vel[b, j, vid, 0], st.vel[b, j, vid, 1] = vx, vy
-                        st.t[b, j, vid] = tb
+                        s_vel[b, j, vid, 0], s_vel[b, j, vid, 1] = vx, vy
+                        s_t[b, j, vid] = tb
                     dn = math.sqrt(dx * dx + dy * dy)
                     h = dx * dx + dy * dy - rec.dist * rec.dist
                     hd = 2.0 * (dx * wu + dy * wv)
@@ -328,7 +331,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
-                st.phi[b, j] = phi
+                s_phi[b, j] = phi
                 active[b, j] = violated
                 infeasible[b, j] = False
                 corr[b, j] = 0.0

@@ -215,3 +215,30 @@ def test_bad_filter_options_name_the_field(opts, match):
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
     assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel) == (0.3, 1.0, 2.0, 0.3)
+
+
+def test_filter_parallel_batch_equals_serial():
+    """B = 64 envs on every numba thread equal the same envs run one thread (the filter's memory is written in the
+    parallel kernel too: the leader's acceleration estimate changes the commands right after the start)."""
+    import numba
+
+    from auvform_env.batch import FormationBatch
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one numba thread on this machine: serial and parallel kernels are the same code path")
+    out = []
+    for threads in (2, 1):
+        numba.set_num_threads(threads)
+        try:
+            b = FormationBatch(EnvConfig(scenario="F2-five", limits="realistic", safety_filter="cbf"), 64)
+            b.reset(seed=3)
+            rng = np.random.default_rng(1)
+            n_active = 0
+            for _ in range(60):
+                b.step(rng.uniform(-1, 1, (64, 5, 3)))
+                n_active += int(b.filter_active.sum())
+            out.append((b.y.copy(), b.filter_memory.t.copy(), n_active))
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    assert out[0][2] > 0 and np.isfinite(out[0][1]).any()
