@@ -13,9 +13,9 @@ the true state:
 plus the ideal reference. Output in ``--out``: ``degradation.csv`` (one row per episode), ``degradation.md``
 (mean steady RMS over seeds per setting, with collisions / early ends) and ``degradation.png``.
 
-The law "breaks" at a setting where any seed ends early (collision, formation lost, numerical blow-up) or the
-mean steady RMS exceeds ``BREAK_FACTOR`` x its ideal value and ``BREAK_FLOOR_M``: reported per controller and
-scenario.
+The law "breaks" at the first setting where any seed ends early (collision, formation lost, numerical blow-up)
+or the mean steady RMS exceeds ``BREAK_RMS_M`` (a quarter of F1's 2 m slot distance): reported per controller
+and scenario.
 
     python -m agents.degradation --out docs/results/degradation
 """
@@ -33,9 +33,8 @@ import numpy as np
 SIGMA_RANGE = (0.0, 0.01, 0.05, 0.2)  # m
 DELAY = (0.0, 0.5, 1.0, 2.0, 4.0)  # s
 LOSS = 0.1
-BREAK_FACTOR = 10.0
-BREAK_FLOOR_M = 0.05
-CONTROLLERS = "lyapunov-3in,ppo,residual"
+BREAK_RMS_M = 0.5
+CONTROLLERS = "lyapunov-3in,lyapunov-3in+cbf,ppo,residual"
 SCENARIOS = "F1,F4"
 
 
@@ -103,14 +102,12 @@ def breaks(summary) -> dict:
     scens = sorted({k[3] for k in summary})
     for c in ctrls:
         for s in scens:
-            ideal = summary.get(("ideal", 0.0, c, s))
-            base = ideal[0] if ideal else math.nan
             for sweep in ("scanner", "acoustic"):
                 xs = sorted(k[1] for k in summary if k[0] == sweep and k[2] == c and k[3] == s)
                 first = None
                 for x in xs:
                     mean, _, ended, _ = summary[(sweep, x, c, s)]
-                    if ended or not math.isfinite(mean) or (mean > BREAK_FACTOR * base and mean > BREAK_FLOOR_M):
+                    if ended or not math.isfinite(mean) or mean > BREAK_RMS_M:
                         first = x
                         break
                 out[(c, s, sweep)] = first
@@ -134,7 +131,7 @@ def markdown(summary, seeds, limits) -> str:
         cells = [_fmt(summary[(sweep, x, c, s)]) if (sweep, x, c, s) in summary else "-" for c, s in cols]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", f"Where each controller breaks (first setting with an early end, or mean steady RMS above "
-              f"{BREAK_FACTOR:g}x its ideal value and {BREAK_FLOOR_M:g} m):", ""]  # fmt: skip
+              f"{BREAK_RMS_M:g} m):", ""]  # fmt: skip
     for (c, s, sweep), x in sorted(breaks(summary).items()):
         unit = "m" if sweep == "scanner" else "s"
         what = "sigma_range" if sweep == "scanner" else "delay"

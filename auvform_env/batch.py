@@ -118,6 +118,8 @@ class FormationBatch:
         # neighbour accelerations are estimated from consecutive perceived velocities when those are current
         # (exact neighbours: ideal and acoustic modes); the scanner's held, differenced ones are too coarse
         self._estimate_acc = not config.sensing.scanner_on
+        # the random family keeps its slots this far apart at least (random_family.random_scenario)
+        self._safety_gap = config.safety_radius + (config.cbf.margin_m if self._filter_on else 0.0)
         self.aux = np.zeros((B, N + 1, N_AUX))
         self.done = np.ones(B, dtype=bool)
         self.scenarios: list = [None] * B
@@ -179,7 +181,7 @@ class FormationBatch:
     def _scenario_for(self, b) -> Scenario:
         cfg = self.config
         if cfg.scenario == "random":
-            s = random_scenario(self._rngs[b], cfg.random, cfg.limits or "none")
+            s = random_scenario(self._rngs[b], cfg.random, cfg.limits or "none", self._safety_gap)
         else:
             s = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
         if cfg.single and s.n_followers > 1:

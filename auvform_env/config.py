@@ -155,9 +155,6 @@ class EnvConfig:
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):
             raise ValueError(f"random must be a RandomSpec or a dict of its fields, got {type(self.random).__name__}")
-        if self.scenario == "random" and self.random.min_slot_gap <= self.safety_radius:
-            raise ValueError(f"random.min_slot_gap ({self.random.min_slot_gap:g} m) must exceed safety_radius "
-                             f"({self.safety_radius:g} m): slots closer than that are collisions by design")
 
     @classmethod
     def from_options(cls, **options) -> EnvConfig:

@@ -155,13 +155,16 @@ def _place_followers(lead, slot_x, slot_y, tries, gap, out):
                 break
 
 
-def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none") -> Scenario:
+def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "none",
+                    safety_gap: float = 0.0) -> Scenario:  # fmt: skip
     """Draw one scenario of the random family (slots, offsets, path, disturbances, current, mass).
 
     Slots: the first of SLOT_TRIES uniform layouts (rho in rho_range, any bearing) that keeps
     min_slot_gap and, under speed limits, is flyable, else rings (_ring_slots). Flyable (the feasibility
     rule): every slot's peak speed on the drawn path (:func:`slot_speed_max`) is at most
-    FEASIBLE_SPEED_FRACTION of the surge limit of ``limits``; with ``limits="none"`` every layout is.
+    FEASIBLE_SPEED_FRACTION of the surge limit of ``limits``; with ``limits="none"`` every layout is. Slots
+    keep max(min_slot_gap, ``safety_gap``) apart (the env passes its safety radius, plus the CBF margin when
+    the filter is on): a layout whose slots are closer than the safety radius is a collision by design.
     Followers start a uniform offset_range distance from
     their slots (first of PLACE_TRIES candidates clear of the vehicles already placed), headed
     within 0.5 rad of the leader. Candidates are drawn in bulk: a reset costs tens of microseconds.
@@ -176,11 +179,12 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
         flyable = (slot_speed_max(name, spec.duration, rho, bear) <= FEASIBLE_SPEED_FRACTION * u_max).all(axis=1)
     else:
         flyable = np.ones(SLOT_TRIES, dtype=bool)
-    k = _first_layout(rho, bear, float(spec.min_slot_gap), flyable)
+    gap = max(float(spec.min_slot_gap), float(safety_gap))
+    k = _first_layout(rho, bear, gap, flyable)
     if k >= 0:
         rho, bear = rho[k], bear[k]
     else:
-        rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], spec.min_slot_gap), spec.min_slot_gap)
+        rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], gap), gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
     slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
     x0, y0, p0 = start
@@ -192,7 +196,7 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     tries = np.stack([lo + (hi - lo) * u[..., 0], math.pi * (2.0 * u[..., 1] - 1.0), lead[2] + u[..., 2] - 0.5], -1)
     poses = np.empty((n, 3))
     _place_followers(np.array(lead[:2]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), tries,
-                     float(spec.min_slot_gap), poses)  # fmt: skip
+                     gap, poses)  # fmt: skip
     fol = [(float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0) for p in poses]
     dist = ()
     if rng.random() < spec.disturbance_prob:

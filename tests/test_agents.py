@@ -78,6 +78,7 @@ def test_short_ppo_holds_the_formation(tmp_path):
 
 
 def test_interrupt_and_resume_reach_same_step_count(tmp_path):
+    handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs as a background job
     full = train(TrainConfig(total_timesteps=500, out_dir=str(tmp_path / "full"), **TINY), export=False)
     n_full = json.load(open(os.path.join(full, "result.json")))["num_timesteps"]
 
@@ -97,7 +98,7 @@ def test_interrupt_and_resume_reach_same_step_count(tmp_path):
     train(TrainConfig(total_timesteps=500, out_dir=out, **TINY), resume=True, export=False)
     n_cut = json.load(open(os.path.join(out, "result.json")))["num_timesteps"]
     assert n_cut == n_full
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler_before  # train restored whatever was there
 
 
 def _meta(path):

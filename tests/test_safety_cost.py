@@ -93,9 +93,17 @@ def test_bad_safety_options_name_the_field(bad):
         EnvConfig(**{key: value})
 
 
-def test_random_slots_must_clear_the_safety_radius():
-    with pytest.raises(ValueError, match="min_slot_gap"):
-        EnvConfig(scenario="random", random={"min_slot_gap": 0.2}, safety_radius=0.3)
+def test_random_slots_clear_the_safety_radius():
+    """The env's safety radius above the family's min_slot_gap widens the gap between slots to it."""
+    b = FormationBatch(EnvConfig(scenario="random", random={"n_followers": 4, "min_slot_gap": 0.2},
+                                 safety_radius=2.5, lost_bound=1e3), 16)  # fmt: skip
+    b.reset(seed=0)
+    for s in b.scenarios:
+        pts = np.array([[0.0, 0.0]] + [[sl.rho_d * math.cos(sl.phibar), sl.rho_d * math.sin(sl.phibar)]
+                                         for sl in s.slots])  # fmt: skip
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        assert d.min() >= 2.5 - 1e-9
 
 
 @pytest.mark.parametrize("n", [3, 6])
