@@ -10,6 +10,8 @@ reach the kernels through one packing (:mod:`auvform_env.pack`).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ._jit import get_num_threads, kernel
@@ -19,8 +21,9 @@ from .global_state import global_state
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observe, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
-from .perceive import MODE_CODES, perceive, perception_buffers
+from .perceive import MODE_CODES, ObsLayout, perceive, perception_buffers
 from .random_family import random_scenario
+from .safety import filter_commands, filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
 from .sensing import Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -89,17 +92,34 @@ class FormationBatch:
         self.packer = WorldPacker(B, N)
         self.seen = observed_buffers(B, N)  # observation + true errors of the current state
         self.layout = config.layout
-        self.sensing = Sensing(config.sensing, B, N, config.control_dt)
+        self._filter_on = config.safety_filter == "cbf"
+        k_obs = config.n_neighbours if self.layout.version == 2 else 0
+        # the filter perceives every other vehicle (the observation's K nearest are the first K of them): a
+        # vehicle closing in fast from beyond the K nearest must be seen before it is among them
+        k_p = max(k_obs, N) if self._filter_on else k_obs
+        spec = config.sensing
+        if spec.scanner.n_neighbours != k_p:
+            spec = dataclasses.replace(spec, scanner=dataclasses.replace(spec.scanner, n_neighbours=k_p))
+        self.sensing = Sensing(spec, B, N, config.control_dt)
         self._sense_mode = MODE_CODES[config.sensing.mode]
-        # layout 1 under ideal sensing is observe()'s table itself; everything else goes through perceive()
-        self._perceived = self.layout.version == 2 or self.sensing.active
-        self.perceived = perception_buffers(B, N, self.layout.n_neighbours if self.layout.version == 2 else 0)
+        # layout 1 under ideal sensing without the filter is observe()'s table itself; everything else goes
+        # through perceive(), whose buffer is layout 2 with the neighbours the observation or the filter needs
+        self._perceived = self.layout.version == 2 or self.sensing.active or self._filter_on
+        self.perceived = perception_buffers(B, N, k_p)
         sc = config.sensing.scanner
         self._nb_geom = (float(sc.max_range_m), 0.5 * float(sc.fov_rad))
-        self._obs_lo = self.layout.low if self.layout.version == 2 else np.concatenate(
-            [OBS_LOW, np.zeros(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
-        self._obs_hi = self.layout.high if self.layout.version == 2 else np.concatenate(
-            [OBS_HIGH, np.ones(self.perceived.obs.shape[2] - OBS_DIM, dtype=np.float32)])
+        full = ObsLayout(2, k_p)
+        self._obs_lo, self._obs_hi = full.low, full.high
+        self.safety = None  # the filter's SafetyRec, set at the first reset
+        self.filter_active = np.zeros((B, N), dtype=bool)
+        self.filter_correction = np.zeros((B, N))
+        self.filter_infeasible = np.zeros((B, N), dtype=bool)
+        self.filter_memory = filter_state(B if self._filter_on else 0, N)
+        # neighbour accelerations are estimated from consecutive perceived velocities when those are current
+        # (exact neighbours: ideal and acoustic modes); the scanner's held, differenced ones are too coarse
+        self._estimate_acc = not config.sensing.scanner_on
+        # the random family keeps its slots this far apart at least (random_family.random_scenario)
+        self._safety_gap = config.safety_radius + (config.cbf.margin_m if self._filter_on else 0.0)
         self.aux = np.zeros((B, N + 1, N_AUX))
         self.done = np.ones(B, dtype=bool)
         self.scenarios: list = [None] * B
@@ -120,9 +140,7 @@ class FormationBatch:
         """(B, N, D) the current observation of ``layout`` (a view of the kernels' buffer)."""
         if not self._perceived:
             return self.seen.obs
-        if self.layout.version == 1:
-            return self.perceived.obs[:, :, :OBS_DIM]
-        return self.perceived.obs
+        return self.perceived.obs[:, :, : self.layout.dim]
 
     @property
     def errors(self):
@@ -163,7 +181,7 @@ class FormationBatch:
     def _scenario_for(self, b) -> Scenario:
         cfg = self.config
         if cfg.scenario == "random":
-            s = random_scenario(self._rngs[b], cfg.random, cfg.limits or "none")
+            s = random_scenario(self._rngs[b], cfg.random, cfg.limits or "none", self._safety_gap)
         else:
             s = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
         if cfg.single and s.n_followers > 1:
@@ -207,6 +225,8 @@ class FormationBatch:
                 self.max_steps[b] = min(self.max_steps[b], int(self.step_limit))
             self.packer.pack_env(b, s, s.duration + margin)
         self.done[idx] = False
+        if self._filter_on:
+            self.filter_memory.t[idx] = -np.inf
         if self.gains is None:
             s0 = self.scenarios[0]
             self.gains = gains_rec(s0.gains, self.config.rmap, self.config.leader_recovery)
@@ -214,7 +234,10 @@ class FormationBatch:
             self.limits = limits_rec(s0.limits)
             c = self.config
             self.reward_rec = RewardRec(c.c_phi, c.c_u, self.gains.w_phi, c.lost_bound, c.safety_radius,
-                                        tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]))  # fmt: skip
+                                        tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]), c.on_collision == "terminate",
+                                        c.near_miss_radius, c.near_miss_cost)  # fmt: skip
+            if self._filter_on:
+                self.safety = safety_rec(c.cbf, c.safety_radius, self.gains, self._scale, self.limits)
         observe(self.y, self.t, self.world, self.gains.a, self.seen, idx)
         self._perceive(idx, True)
 
@@ -236,6 +259,10 @@ class FormationBatch:
         u_in, clipped = np.empty((B, N, 3)), np.empty((B, N), dtype=bool)
         if not prepare_actions(a, self._scale, u_in, clipped):
             raise ValueError("actions must be finite (got NaN or inf)")
+        if self._filter_on:
+            filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
+                            self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
+                            self.filter_correction, self.filter_infeasible)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         (advance_parallel if threads > 1 else advance)(
@@ -247,13 +274,16 @@ class FormationBatch:
         observe(self.y, self.t, self.world, self.gains.a, self.seen)
         self._perceive(self._all, False)
         out = outcome_buffers(B, N)
-        outcome(self.errors, a, self.pos_err, self.min_sep, self._ok, self.seen.finite, self.steps, self.max_steps,
-                self.reward_rec, out, self.done)  # fmt: skip
+        outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,
+                self.max_steps, self.reward_rec, out, self.done)  # fmt: skip
         info = {
             "reward_position": out.r_pos, "reward_heading": out.r_phi, "reward_action": out.r_act, "U2": out.u2,
             "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),
             "action_clipped": clipped, "numerical_error": out.numerical, "formation_lost": out.lost,
-            "collision": out.collision, "position_error": self.pos_err.copy(), "min_separation": self.min_sep.copy(),
+            "collision": out.collision, "position_error": self.pos_err.copy(),
+            "min_separation": self.seen.nearest.copy(), "cost": out.cost,
+            "filter_active": self.filter_active.copy(), "filter_correction": self.filter_correction.copy(),
+            "filter_infeasible": self.filter_infeasible.copy(),
             "t": self.t.copy(),
         }  # fmt: skip
         return self.obs.copy(), out.reward, out.terminated, out.truncated, info

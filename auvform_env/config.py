@@ -11,10 +11,12 @@ from . import validate as V
 from .params import LIMITS
 from .perceive import LAYOUTS, MAX_NEIGHBOURS, ObsLayout
 from .random_family import RandomSpec
+from .safety import SAFETY_FILTERS, CBFParams
 from .scenarios import SCENARIOS, Scenario
 from .sensing import MODES, SensingSpec
 
 ACTION_MODES = ("velocity", "force")
+ON_COLLISION = ("terminate", "continue")
 
 
 def resolve_scenario_option(spec):
@@ -53,6 +55,11 @@ class EnvConfig:
     c_phi, c_u: reward weights of e_phi^2 and |action|^2.
     lost_bound: formation lost when a follower's |e_xy| exceeds it (m).
     safety_radius: collision when two vehicles' reference points come closer (m).
+    on_collision: ``"terminate"`` (default: a collision ends the episode) or ``"continue"`` (it is only
+        costed, ``info["cost"]``, so constrained-RL methods can learn from it).
+    near_miss_radius, near_miss_cost: the cost's near-miss ramp (:mod:`auvform_env.outcome`): from
+        near_miss_cost at safety_radius down to 0 at near_miss_radius (m); near_miss_cost=0, or a
+        near_miss_radius not above safety_radius, disables it.
     duration: episode length (s); None keeps the scenario's.
     random: the RandomSpec of the random family. rmap: the leader's Eq. 10 map.
     leader_recovery: stop-and-turn heading recovery of the leader when |e3| nears pi/2 (on by
@@ -65,6 +72,10 @@ class EnvConfig:
         ``"scanner+acoustic"``, a dict ``{"mode": ..., "scanner": {...}, "acoustic": {...}}`` or a
         :class:`~auvform_env.sensing.SensingSpec` (:mod:`auvform_env.sensing`); stored as a SensingSpec.
         Its scanner's ``n_neighbours`` is set to this config's.
+    safety_filter: ``"none"`` (default) or ``"cbf"``: every follower's velocity command passes through the
+        control-barrier-function filter of :mod:`auvform_env.safety` (velocity mode; needs n_neighbours >= 1;
+        works with either layout: the filter reads the perceived neighbour block itself).
+    cbf: the filter's :class:`~auvform_env.safety.CBFParams` (or a dict of its fields).
     """
 
     scenario: object = "F1"
@@ -77,6 +88,9 @@ class EnvConfig:
     c_u: float = 0.01
     lost_bound: float = 20.0
     safety_radius: float = 0.3
+    on_collision: str = "terminate"
+    near_miss_radius: float = 1.0
+    near_miss_cost: float = 0.1
     duration: float | None = None
     random: RandomSpec = field(default_factory=RandomSpec)
     rmap: str = "robust"
@@ -85,6 +99,8 @@ class EnvConfig:
     obs_layout: int = 2
     n_neighbours: int = 3
     sensing: object = "ideal"
+    safety_filter: str = "none"
+    cbf: object = None
 
     _label_prefix = ""  # options are named as passed: "control_dt must be ...", not "EnvConfig.control_dt"
 
@@ -109,6 +125,9 @@ class EnvConfig:
         V.number(self, "c_u", lo=0.0, hi=1e6)
         V.number(self, "lost_bound", lo=0.0, hi=1e6, unit="m")
         V.number(self, "safety_radius", lo=0.0, hi=1e3, unit="m")
+        V.choice(self, "on_collision", ON_COLLISION, what=list(ON_COLLISION))
+        V.number(self, "near_miss_radius", lo=0.0, hi=1e3, unit="m")
+        V.number(self, "near_miss_cost", lo=0.0, hi=1.0)
         V.vector(self, "action_scale", 3, lo=0.0, lo_open=True, hi=1e6, allow_none=True)
         V.number(self, "duration", lo=0.0, lo_open=True, hi=1e6, unit="s", allow_none=True)
         V.flag(self, "leader_recovery")
@@ -122,6 +141,16 @@ class EnvConfig:
         if spec.scanner.n_neighbours != self.n_neighbours:
             spec = replace(spec, scanner=replace(spec.scanner, n_neighbours=int(self.n_neighbours)))
         object.__setattr__(self, "sensing", spec)
+        V.choice(self, "safety_filter", SAFETY_FILTERS, what=list(SAFETY_FILTERS))
+        try:
+            object.__setattr__(self, "cbf", CBFParams.from_options(self.cbf))
+        except ValueError as exc:
+            raise ValueError(f"cbf: {exc}") from None
+        if self.safety_filter == "cbf" and self.action_mode != "velocity":
+            raise ValueError("safety_filter='cbf' filters velocity commands: it needs action_mode='velocity', "
+                             f"got {self.action_mode!r}")  # fmt: skip
+        if self.safety_filter == "cbf" and self.n_neighbours < 1:
+            raise ValueError("safety_filter='cbf' needs the neighbour block: n_neighbours must be >= 1, got 0")
         if isinstance(self.random, dict):
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):

@@ -147,6 +147,7 @@ class Perception(NamedTuple):
     pv_p: np.ndarray  # (B, N, L, 2) and positions
     best: np.ndarray  # (B, N, K + 1, 2) exact neighbours: scratch (squared distance, vehicle) of the K nearest so
     #                   far; scanner: [k, 1] the k-th nearest entry of the last scan, [K, 0] how many (held)
+    nb_id: np.ndarray  # (B, N, K) int64 vehicle in each neighbour slot: 0 the leader, 1 + m follower m, -1 none
     veh: np.ndarray  # (B, 4, N + 1) scratch: earth-frame x, y, vx, vy of every vehicle (leader first)
     d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand
 
@@ -158,7 +159,8 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
     return Perception(np.zeros((B, N, NB0 + NBW * K), dtype=np.float32), z(B, N, 6), z(B, N, 2), z(B, N), z(B, N),
                       np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
                       z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
-                      z(B, N, K + 1, 2), z(B, 4, N + 1), z(B, N + 1))  # fmt: skip
+                      z(B, N, K + 1, 2), np.full((B, N, K), -1, dtype=np.int64), z(B, 4, N + 1),
+                      z(B, N + 1))  # fmt: skip
 
 
 @inlined
@@ -279,6 +281,7 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
             # ------------------------------------------------ the neighbour block
             for k in range(K):
                 q = NB0 + NBW * k
+                ps.nb_id[b, j, k] = -1
                 for f in range(NBW):
                     ob[q + f] = 0.0
             if exact_nb:
@@ -318,6 +321,7 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                     m = int(best[k, 1])
                     _write_neighbour(ob, k, veh[0, m] - xj, veh[1, m] - yj, veh[2, m] - vxj, veh[3, m] - vyj, cj, sj,
                                      m == 0)  # fmt: skip
+                    ps.nb_id[b, j, k] = m
             elif K > 0:
                 if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
                     for m in range(L):
@@ -369,6 +373,7 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                     ps.best[b, j, K, 0] = count
                 for k in range(int(ps.best[b, j, K, 0])):  # the held entries, in the follower's current frame
                     pick = int(ps.best[b, j, k, 1])
+                    ps.nb_id[b, j, k] = ps.sc_id[b, j, pick]
                     vx = ps.sc_v[b, j, pick, 0]
                     vy = ps.sc_v[b, j, pick, 1]
                     known = ps.sc_vok[b, j, pick]

@@ -58,7 +58,8 @@ def neighbour_block(obs, K):
 
 
 def ideal_neighbours(y, K, include_leader=True, max_range_m=30.0, fov_rad=2 * math.pi):
-    """(B, N, K, 6) the exact neighbour block and (B, N) how many vehicles were visible (before the cut to K)."""
+    """(B, N, K, 6) the exact neighbour block, (B, N) how many vehicles were visible (before the cut to K) and
+    (B, N, K) the vehicle in each slot (0 the leader, 1 + m follower m, -1 none)."""
     V = vehicles(y)
     B, N = V.shape[0], V.shape[1] - 1
     own = V[:, 1:]
@@ -82,7 +83,9 @@ def ideal_neighbours(y, K, include_leader=True, max_range_m=30.0, fov_rad=2 * ma
     full = np.stack(cols, axis=-1) * take(ok)[..., None]
     out = np.zeros((B, N, K, NBW))
     out[:, :, : full.shape[2]] = np.clip(full, -NB_HIGH, NB_HIGH)
-    return out, ok.sum(axis=-1)
+    ids = np.full((B, N, K), -1)
+    ids[:, :, : full.shape[2]] = np.where(take(ok), order, -1)
+    return out, ok.sum(axis=-1), ids
 
 
 def slot_array(batch):
@@ -156,9 +159,10 @@ def test_neighbour_block_against_numpy(variant, scenario, options, K):
     assert batch.obs.shape == (3, batch.n, NB0 + NBW * K)
     n_visible = []
     for _ in run(batch, 250):
-        want, vis = ideal_neighbours(batch.y, K, include_leader=mode == "ideal", **scanner)
+        want, vis, ids = ideal_neighbours(batch.y, K, include_leader=mode == "ideal", **scanner)
         got = neighbour_block(batch.obs, K)
         np.testing.assert_array_equal(got[..., 4:], want[..., 4:])  # is_leader and mask exactly
+        np.testing.assert_array_equal(batch.perceived.nb_id, ids)
         np.testing.assert_allclose(got[..., :4], want[..., :4], atol=1e-5, rtol=1e-6)
         n_visible.append(vis)
     n_visible = np.array(n_visible)
@@ -282,6 +286,7 @@ class ScannerReference:
         ev = earth_velocity(own)
         B, N = own.shape[:2]
         out = np.zeros((B, N, self.K, NBW))
+        self.ids = np.full((B, N, self.K), -1)  # the vehicle in each slot (0 the leader, 1 + m follower m)
         for b in range(B):
             for j in range(N):
                 near = sorted(self.entries[b][j], key=lambda e: e[1])[: self.K]  # stable: leader first on ties
@@ -290,6 +295,7 @@ class ScannerReference:
                     if v is not None:
                         out[b, j, k, 2:4] = to_body(v[0] - ev[b, j, 0], v[1] - ev[b, j, 1], own[b, j, 2])
                     out[b, j, k, 4:] = (vid == 0, 1.0)
+                    self.ids[b, j, k] = vid
         return np.clip(out, -NB_HIGH, NB_HIGH)
 
 
@@ -320,6 +326,7 @@ def test_scanner_leader_estimate_and_neighbours(mode, scanner):
         np.testing.assert_array_equal(obs[..., 17], ref.lead_ok)
         np.testing.assert_array_equal(obs[..., 18], have)
         np.testing.assert_allclose(neighbour_block(obs, K), ref.neighbours(batch), atol=1e-4, rtol=1e-5)
+        np.testing.assert_array_equal(batch.perceived.nb_id, ref.ids)
         ages.append(obs[..., 15][ref.lead_ok])
         stale += int(((out.scan_t < t[:, None]) & ref.lead_ok).sum())
     ages = np.concatenate(ages)
