@@ -25,10 +25,19 @@ from .perceive import MODE_CODES, ObsLayout, perceive, perception_buffers
 from .random_family import random_scenario
 from .safety import filter_commands, filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
-from .sensing import Sensing
+from .sensing import RESERVE, Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 MAX_ENVS = 1 << 20  # environments per batch (a state row each: 1M envs of 5 followers hold 0.3 GB)
+NOISE_BUDGET = 64 << 20  # bytes of the scanner's pre-drawn noise per batch (3 N^2 normals per env and scan)
+
+
+def noise_block(num_envs: int, n_followers: int) -> int:
+    """Scans per env per pre-drawn noise block (:class:`~auvform_env.sensing.Sensing`): 64 when small (fewer
+    refills, each a Python loop over the envs), fewer within :data:`NOISE_BUDGET` when B N^2 is large (the fixed
+    16 held 1.6 GB at B = 1024, N = 64). The numbers drawn, and so every result, do not depend on it."""
+    per_scan = 3 * n_followers * n_followers * 8 * num_envs
+    return int(min(64, max(RESERVE, NOISE_BUDGET // per_scan)))
 
 __all__ = ["FormationBatch", "EnvConfig", "OBS_DIM", "OBS_LOW", "OBS_HIGH", "prepare_actions"]
 
@@ -100,7 +109,7 @@ class FormationBatch:
         spec = config.sensing
         if spec.scanner.n_neighbours != k_p:
             spec = dataclasses.replace(spec, scanner=dataclasses.replace(spec.scanner, n_neighbours=k_p))
-        self.sensing = Sensing(spec, B, N, config.control_dt)
+        self.sensing = Sensing(spec, B, N, config.control_dt, block=noise_block(B, N))
         self._sense_mode = MODE_CODES[config.sensing.mode]
         # layout 1 under ideal sensing without the filter is observe()'s table itself; everything else goes
         # through perceive(), whose buffer is layout 2 with the neighbours the observation or the filter needs

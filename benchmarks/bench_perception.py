@@ -11,10 +11,10 @@ Prints:
 (b) K = 3 at N in (5, 16, 64): the cost of the O(N^2) neighbour selection and scan, the same three sides.
 (c) where a sensed step's time goes, per kernel (ms per step, the batch's calls timed one by one): the world
     integration, layout 1 (``observe``), the sensors (noise refill and ``step_sensing``), layout 2
-    (``perceive``), rewards and ends (``outcome``), the rest (action checks, info copies, resets). It runs
-    ``--profile-steps`` (>= 330) steps, so that the scanner's noise blocks are refilled at least twice (every 15
-    scans, 150 steps at 5 Hz): at large N the windows of (b) hold fewer steps than that and so leave the refill
-    (3 N^2 normals per env and scan) out of the sensed rate; (c) shows its amortised share.
+    (``perceive``), rewards and ends (``outcome``), the rest (action checks, info copies, resets). It runs at
+    least ``--profile-steps`` steps and long enough for two refills of the scanner's noise blocks (3 N^2 normals
+    per env and scan, drawn ``batch.noise_block(B, N)`` scans at a time): the windows of (a) and (b) may hold
+    fewer steps than one refill cycle and then leave its cost out of the sensed rate; (c) shows its share.
 
 Each comparison is ``--rounds`` rounds after warm-up; in a round each side runs a fixed number of steps (calibrated
 once to about ``--seconds``), the sides in turn, so a varying machine load hits every side of a round alike.
@@ -52,6 +52,7 @@ from bench_envs import compare, fmt, ours_batch, vmas_batch  # noqa: E402
 import auvform_env.batch as batch_mod  # noqa: E402
 import auvform_env.sensing as sensing_mod  # noqa: E402
 from auvform_env._jit import get_num_threads  # noqa: E402
+from auvform_env.config import EnvConfig  # noqa: E402
 
 SIDES = (
     ("layout 1, ideal", {"obs_layout": 1}),
@@ -99,7 +100,7 @@ def table_b(B, Ns, sec, rep):
         cmp = compare([lambda o=o, N=N: ours_batch(B, N, **o) for _, o in SIDES], sec, rep)
         cells = [f"{fmt(cmp[i] / N)} ({fmt(cmp[i])}) {cmp.ratio(i, 0)[0]:.2f}x" for i in range(len(SIDES))]
         print(line.format(str(N), *cells))
-    print("(the sensed windows at large N hold fewer than the 150 steps between noise refills: see (c) for its share)")
+    print("(the windows may hold no refill of the scanner's pre-drawn noise: (c) shows its share of a sensed step)")
 
 
 class Timed:
@@ -120,9 +121,26 @@ class Timed:
         setattr(self.module, self.name, self.fn)
 
 
-def profile(B, N, steps):
-    """Per-kernel time of a sensed step (ms per step), each kernel's calls timed inside one run of ``steps``."""
-    step, _ = ours_batch(B, N, **SIDES[SENSED][1])
+def profile(B, N, min_steps):
+    """Per-kernel time of a sensed step (ms per step), each kernel's calls timed inside one run of at least
+    ``min_steps`` steps that holds two refills of the scanner's noise blocks."""
+    cfg = EnvConfig.from_options(scenario="random", random={"n_followers": N}, **SIDES[SENSED][1])
+    batch = batch_mod.FormationBatch(cfg, B)
+    batch.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-1.0, 1.0, size=(16, B, N, 3))
+    k = [0]
+
+    def step():
+        _, _, term, trunc, _ = batch.step(acts[k[0] % 16])
+        k[0] += 1
+        if (term | trunc).any():
+            batch.reset_envs(term | trunc)
+
+    for _ in range(20):
+        step()
+    per_scan = round(1.0 / (cfg.sensing.scanner.rate_hz * cfg.control_dt))
+    refill_every = batch.sensing.noise.normal.shape[1] - sensing_mod.RESERVE + 1  # scans
+    steps = max(min_steps, 2 * refill_every * per_scan + per_scan)
     names = [(batch_mod, "advance"), (batch_mod, "advance_parallel"), (batch_mod, "observe"),
              (sensing_mod, "refill_noise"), (sensing_mod, "step_sensing"), (batch_mod, "perceive"),
              (batch_mod, "outcome")]  # fmt: skip
@@ -140,7 +158,8 @@ def profile(B, N, steps):
              "layout 2 (perceive)": timers[5].total, "outcome": timers[6].total}  # fmt: skip
     parts["rest (checks, info, resets)"] = total - sum(parts.values())
     ms = 1e3 / steps
-    print(f"    N = {N}: {total * ms:.2f} ms per step = " + ", ".join(
+    block = batch.sensing.noise.normal.shape[1]
+    print(f"    N = {N} ({steps} steps, noise block {block} scans): {total * ms:.2f} ms per step = " + ", ".join(
         f"{k} {v * ms:.2f} ({100 * v / total:.0f} %)" for k, v in parts.items()))  # fmt: skip
 
 
@@ -151,7 +170,7 @@ def main(argv=None):
     p.add_argument("--envs", type=int, default=1024, help="batch size B")
     p.add_argument("--followers", type=int, default=5, help="N of table (a)")
     p.add_argument("--scaling", default="5,16,64", help="N of table (b), comma separated ('' to skip)")
-    p.add_argument("--profile-steps", type=int, default=330, help="steps of the per-kernel profile (>= 330; 0 skips)")
+    p.add_argument("--profile-steps", type=int, default=200, help="least steps of the per-kernel profile (0 skips)")
     args = p.parse_args(argv)
     if not (args.seconds > 0 and args.rounds >= 1 and args.envs >= 1 and args.followers >= 1):
         p.error("--seconds must be > 0, --rounds, --envs and --followers >= 1")
@@ -167,9 +186,9 @@ def main(argv=None):
         table_b(args.envs, Ns, args.seconds, args.rounds)
     if args.profile_steps:
         print()
-        print(f"(c) where a sensed step goes ({SIDES[SENSED][0]}, B = {args.envs}, {args.profile_steps} steps)")
+        print(f"(c) where a sensed step goes ({SIDES[SENSED][0]}, B = {args.envs}), ms per step and share")
         for N in sorted({args.followers, *Ns}):
-            profile(args.envs, N, max(args.profile_steps, 330))
+            profile(args.envs, N, args.profile_steps)
     return 0
 
 

@@ -635,6 +635,23 @@ def test_parallel_perceive_kernel_equals_serial(mode):
                 assert mine.tobytes() == getattr(batch.perceived, name).tobytes(), (name, chunks)
 
 
+@pytest.mark.parametrize("mode", ["scanner", "scanner+acoustic"])
+def test_noise_block_size_changes_nothing(mode):
+    """The batch sizes the sensors' pre-drawn noise blocks by B N^2 (batch.noise_block: 64 scans when small, down to
+    2 within NOISE_BUDGET); any size gives the same run bit for bit."""
+    from auvform_env.batch import NOISE_BUDGET, noise_block
+    from auvform_env.sensing import RESERVE, Sensing
+
+    assert noise_block(1024, 5) == 64 and noise_block(1024, 16) == 10 and noise_block(1024, 64) == RESERVE
+    assert 1024 * noise_block(1024, 16) * 3 * 16 * 16 * 8 <= NOISE_BUDGET
+    runs = [make_batch("random", 3, sensing=mode, random={"n_followers": 4}) for _ in range(2)]
+    assert runs[0].sensing.noise.normal.shape[1] == 64
+    b = runs[1]
+    b.sensing = Sensing(b.sensing.spec, b.num_envs, b.n, b.config.control_dt, block=RESERVE)
+    for _ in zip(run(runs[0], 600), run(runs[1], 600)):
+        assert runs[0].obs.tobytes() == runs[1].obs.tobytes()
+
+
 # ---------------------------------------------------------------------------------------------- bad values
 BAD = [("obs_layout", v, ["obs_layout"]) for v in (0, 3, "2", 1.5, True)]
 BAD += [("n_neighbours", v, ["n_neighbours"]) for v in (-1, 65, 2.5, "3", True)]
