@@ -111,7 +111,9 @@ def slot_speed_max(name: str, duration: float, rho, bear) -> np.ndarray:
     """
     rho, bear = np.asarray(rho, dtype=float), np.asarray(bear, dtype=float)
     coef = np.stack([np.ones_like(rho), -2.0 * rho * np.sin(bear), rho * rho], axis=-1)
-    return np.sqrt(np.maximum(coef @ _speed_terms(name, float(duration)), 0.0).max(axis=-1))
+    # one 2-D product (BLAS) rather than a stack of small ones: a third of a reset's time otherwise
+    peak = (coef.reshape(-1, 3) @ _speed_terms(name, float(duration))).max(axis=-1)
+    return np.sqrt(np.maximum(peak, 0.0)).reshape(rho.shape)
 
 
 @kernel
