@@ -2,11 +2,12 @@
 
 After Wang, Ames & Egerstedt, "Safety barrier certificates for collision-free multirobot systems" (IEEE T-RO
 33(3), 2017): each follower i minimally changes its commanded surge and sway so that, for every vehicle j it
-perceives (the neighbour block of :mod:`auvform_env.perceive`, the leader included when sensed), the barrier
+perceives (:mod:`auvform_env.perceive`, the leader included when sensed), the barrier
 
     h_ij = |d|^2 - D^2,   d = p_j - p_i (reference points),   D = safety_radius + margin_m
 
-stays non-negative. Written for the velocity-command interface of Eq. 16: under a held command V_c
+stays non-negative (the filter perceives every other vehicle, through the same sensing as the policy; the
+observation's neighbour block holds the K nearest of them). Written for the velocity-command interface of Eq. 16: under a held command V_c
 (V_c' = 0) Eq. 16 with the nominal model makes the body velocities obey nu' = K (V_c - nu) (Eq. 17), so
 the command reaches the position only through the velocity loop and h has **relative degree 2** in V_c
 (relative degree 1 would treat the command as the velocity, ignoring the 1/K = 0.1 s lag, i.e. ~0.2 m of
@@ -18,8 +19,8 @@ condition (Nguyen & Sreenath 2016; Xiao & Belta 2019) with rates alpha1, alpha2,
 with h' = 2 d.w (w = p_j' - p_i', the neighbour block's relative velocity) and, in the follower's frame,
 h'' = 2 |w|^2 + 2 d.(a_j - a_i), a_i = nu' + r (-v, u) = K (V_c - nu) + r (-v, u), is linear in (u_c, v_c):
 
-    2 K1 d_x u_c + 2 K2 d_y v_c <= 2|w|^2 + 2 (K1 d_x u + K2 d_y v) + 2 r (d_x v - d_y u) - 2 |d| a_nb
-                                   + (alpha1 + alpha2) h' + alpha1 alpha2 h,
+    2 K1 d_x u_c + 2 K2 d_y v_c <= 2|w|^2 + 2 d.a_j + 2 (K1 d_x u + K2 d_y v) + 2 r (d_x v - d_y u)
+                                   - 2 |d| a_nb + (alpha1 + alpha2) h' + alpha1 alpha2 h,
 
 where a_j is the neighbour's acceleration: for the leader (which brakes hard after its start transient, e.g.
 3.5 -> 1.2 m/s within 0.3 s on F2-five) the difference of its perceived velocity over the last period when the
@@ -40,10 +41,10 @@ The QP, per follower, in normalised action units x = (u_c / s_u, v_c / s_v):
 Solver, chosen by measurement (``benchmarks/bench_safety.py``): two variables and at most K + 4 rows, so the
 minimiser lies at x_nom, on one constraint line (a projection) or at the intersection of two (KKT in 2-D); the
 compiled solve enumerates those candidates and keeps the feasible one of least cost, which is exact, needs no
-iterations or tolerances, and costs ~0.3 us per active follower. A well-kept package (quadprog, Goldfarb-Idnani)
-solves the same QP in ~10-20 us per call from Python, i.e. ~50-100 ms per step at B = 1024, N = 5 if every
-follower were filtered: 30-60x the whole env step; it is the reference the tests check the compiled solve
-against. When the box and the barrier rows admit no common point (a vehicle that cannot brake in time), the
+iterations or tolerances, and costs 1.5 us per call from Python (dispatch included; less inside the kernel). A
+well-kept package (quadprog, Goldfarb-Idnani) solves the same QP in 22 us per call from Python (measured, K = 3),
+i.e. ~110 ms per step at B = 1024, N = 5 if every follower were filtered: ~40x the whole env step; it is the
+reference the tests check the compiled solve against. When the box and the barrier rows admit no common point (a vehicle that cannot brake in time), the
 filter returns the box point of least worst violation (the small LP :func:`minimax_box`, by its vertices; then
 the nearest to the nominal command) and flags it (``infeasible``).
 
