@@ -8,7 +8,8 @@ perceives (:mod:`auvform_env.perceive`, the leader included when sensed), the ba
 
 stays non-negative (the filter perceives every other vehicle, through the same sensing as the policy; the
 observation's neighbour block holds the K nearest of them). Written for the velocity-command interface of
-Eq. 16: under a held command V_c (V_c' = 0) Eq. 16 with the nominal model makes the body velocities obey nu' = K (V_c - nu) (Eq. 17), so
+Eq. 16: under a held command V_c (V_c' = 0) Eq. 16 with the nominal model makes the body velocities obey nu' = K
+(V_c - nu) (Eq. 17), so
 the command reaches the position only through the velocity loop and h has **relative degree 2** in V_c
 (relative degree 1 would treat the command as the velocity, ignoring the 1/K = 0.1 s lag, i.e. ~0.2 m of
 travel at the closing speeds seen here: as large as the safety radius). The exponential / higher-order CBF
@@ -45,7 +46,8 @@ iterations or tolerances, and costs 1.5 us per call from Python (dispatch includ
 well-kept package (quadprog, Goldfarb-Idnani) solves the same QP in 22 us per call from Python (measured, K = 3),
 i.e. ~110 ms per step at B = 1024, N = 5 if every follower were filtered: ~40x the whole env step; it is the
 reference the tests check the compiled solve against. When the box and the barrier rows admit no common point
-(a vehicle that cannot brake in time), the filter returns the box point of least worst violation (the small LP :func:`minimax_box`, by its vertices; then
+(a vehicle that cannot brake in time), the filter returns the box point of least worst violation (the small LP
+:func:`minimax_box`, by its vertices; then
 the nearest to the nominal command) and flags it (``infeasible``).
 
 When the nominal command satisfies every row, the filter is a no-op: the command is returned unchanged, bit for
