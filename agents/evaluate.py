@@ -129,10 +129,9 @@ def make_controller(name: str, config, policy_dir: str | None = None):
     """
     from baselines.brains import LyapunovFollower
 
-    if "=" not in name and name.endswith(FILTER_SUFFIX) or "=" in name and name.split("=", 1)[0].endswith(
-            FILTER_SUFFIX):  # fmt: skip
-        label = name.split("=", 1)[0]
-        base = name.replace(FILTER_SUFFIX, "", 1)
+    label = name.split("=", 1)[0]
+    if label.endswith(FILTER_SUFFIX):  # "NAME+cbf" or "NAME+cbf=FILE.npz": the brain NAME under the filter
+        base = label[: -len(FILTER_SUFFIX)] + name[len(label) :]
         if config.action_mode != "velocity":
             raise ValueError(f"controller {name!r}: the CBF filter needs action_mode='velocity'")
         return Filtered(make_controller(base, config, policy_dir), label)

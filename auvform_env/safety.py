@@ -275,6 +275,29 @@ def solve_qp2(x_nom, A, b, lo, hi):
 
 
 # ---------------------------------------------------------------------------------------------- the filter
+@inlined
+def _axis_box(vel, g, s, vmax, fmax, mass, K):
+    """One axis of the command box (normalised units): the action box [-1, 1], the velocity limit, and the force
+    limit through nu' = K (V_c - nu): m (K (V_c - nu) - g) within +-fmax (dropped if it excludes the rest)."""
+    lo, hi = max(-1.0, -vmax / s), min(1.0, vmax / s)
+    if math.isfinite(fmax):
+        fl = (vel + (g - fmax / mass) / K) / s
+        fh = (vel + (g + fmax / mass) / K) / s
+        if max(lo, fl) <= min(hi, fh):
+            lo, hi = max(lo, fl), min(hi, fh)
+    return lo, hi
+
+
+@inlined
+def _command_box(u, v, r, rec, plant):
+    """The box of (u_c, v_c) in normalised units (module docstring, "Box constraints")."""
+    gu, gv, _ = body_accel(u, v, r, 0.0, 0.0, 0.0, plant.m11, plant.m22, plant.m33, plant.X_u, plant.Y_v, plant.N_r,
+                           plant.X_uu, plant.Y_vv, plant.N_rr)  # fmt: skip
+    lo0, hi0 = _axis_box(u, gu, rec.s_u, rec.v_u, rec.f_u, plant.m11, rec.K1)
+    lo1, hi1 = _axis_box(v, gv, rec.s_v, rec.v_v, rec.f_v, plant.m22, rec.K2)
+    return lo0, hi0, lo1, hi1
+
+
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, corr, infeasible, n_chunks):
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
@@ -340,23 +363,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                 corr[b, j] = 0.0
                 if not violated:
                     continue  # a no-op, bit for bit
-                # box: action [-1, 1], velocity limits, and the force limits through nu' = K (V_c - nu)
-                gu, gv, _ = body_accel(u, v, r, 0.0, 0.0, 0.0, plant.m11, plant.m22, plant.m33, plant.X_u,
-                                       plant.Y_v, plant.N_r, plant.X_uu, plant.Y_vv, plant.N_rr)  # fmt: skip
-                lo0 = max(-1.0, -rec.v_u / rec.s_u)
-                hi0 = min(1.0, rec.v_u / rec.s_u)
-                lo1 = max(-1.0, -rec.v_v / rec.s_v)
-                hi1 = min(1.0, rec.v_v / rec.s_v)
-                if math.isfinite(rec.f_u):
-                    fl = (u + (gu - rec.f_u / plant.m11) / rec.K1) / rec.s_u
-                    fh = (u + (gu + rec.f_u / plant.m11) / rec.K1) / rec.s_u
-                    if max(lo0, fl) <= min(hi0, fh):
-                        lo0, hi0 = max(lo0, fl), min(hi0, fh)
-                if math.isfinite(rec.f_v):
-                    fl = (v + (gv - rec.f_v / plant.m22) / rec.K2) / rec.s_v
-                    fh = (v + (gv + rec.f_v / plant.m22) / rec.K2) / rec.s_v
-                    if max(lo1, fl) <= min(hi1, fh):
-                        lo1, hi1 = max(lo1, fl), min(hi1, fh)
+                lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
                 x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
                 infeasible[b, j] = not ok
                 du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
