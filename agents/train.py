@@ -54,12 +54,25 @@ import numpy as np
 from agents.policy import residual_action  # numpy only; the exported policy applies the same function
 
 CHECKPOINT_DIR = "checkpoint"
+ENGINES = ("sb3", "rllib")
+ALGORITHMS = ("ppo", "mappo")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on (saved as ``config.json`` beside the run)."""
 
+    engine: str = "sb3"
+    """training engine: 'sb3' (stable-baselines3, in-process) or 'rllib' (Ray RLlib, extra 'rllib'; env runners
+    in Ray workers, on this machine or a cluster)"""
+    algorithm: str = "ppo"
+    """'ppo' (one shared policy, independent critics on each follower's own observation) or 'mappo' (the same
+    actor, a centralised critic that also sees the global state(); auvform_env.global_state)"""
+    num_env_runners: int = 0
+    """rllib: Ray env-runner workers collecting samples (0: sample in the driver process)"""
+    address: str | None = None
+    """rllib: join the running Ray cluster at this address (e.g. 127.0.0.1:6379, or 'auto'); None starts a local
+    Ray for the run and stops it afterwards"""
     total_timesteps: int = 2_500_000
     """total follower decisions to train for (rounded up to whole rollouts of n_steps x num_envs)"""
     seed: int = 0
@@ -166,6 +179,13 @@ class TrainConfig:
     def __post_init__(self):
         from auvform_env.config import ACTION_MODES
 
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        v = self.num_env_runners
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            raise ValueError(f"num_env_runners must be an int >= 0, got {v!r}")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if self.limits not in ("none", "realistic"):
