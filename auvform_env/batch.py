@@ -18,10 +18,10 @@ from ._jit import get_num_threads, kernel
 from .actions import check_actions
 from .config import EnvConfig
 from .global_state import global_state
-from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observe, observed_buffers
+from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
-from .perceive import MODE_CODES, ObsLayout, perceive, perception_buffers
+from .perceive import ObsLayout, perception_buffers, sense_and_perceive
 from .random_family import random_scenario
 from .safety import filter_commands, filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
@@ -110,9 +110,9 @@ class FormationBatch:
         if spec.scanner.n_neighbours != k_p:
             spec = dataclasses.replace(spec, scanner=dataclasses.replace(spec.scanner, n_neighbours=k_p))
         self.sensing = Sensing(spec, B, N, config.control_dt, block=noise_block(B, N))
-        self._sense_mode = MODE_CODES[config.sensing.mode]
-        # layout 1 under ideal sensing without the filter is observe()'s table itself; everything else goes
-        # through perceive(), whose buffer is layout 2 with the neighbours the observation or the filter needs
+        # layout 1 under ideal sensing without the filter is observe_envs' table itself; everything else goes
+        # through the perception kernel, whose buffer is layout 2 with the neighbours the observation or the
+        # filter needs
         self._perceived = self.layout.version == 2 or self.sensing.active or self._filter_on
         self.perceived = perception_buffers(B, N, k_p)
         sc = config.sensing.scanner
@@ -174,12 +174,10 @@ class FormationBatch:
         if self.sensing.active:
             self.sensing.seed(self._rngs)
 
-    def _perceive(self, envs, reset):
-        if self.sensing.active:
-            (self.sensing.reset if reset else self.sensing.step)(self.t, self.y, envs)
-        if self._perceived:
-            perceive(self.y, self.t, self.world.slots, self.gains.a, self.seen.finite, reset, envs, self._sense_mode,
-                     self.sensing.out, self.perceived, self.seen.obs, self._obs_lo, self._obs_hi, *self._nb_geom)
+    def _observe(self, envs, reset):
+        """The true state's errors and separations, then (when perceived) the sensors and the observation."""
+        sense_and_perceive(self.y, self.t, self.world.slots, self.gains.a, self.seen, self.sensing, self.perceived,
+                           self._perceived, reset, envs, self._obs_lo, self._obs_hi, *self._nb_geom)  # fmt: skip
 
     def state(self) -> np.ndarray:
         """(B, 12 + 11 N) float32 global state of every env (:mod:`auvform_env.global_state`)."""
@@ -247,8 +245,7 @@ class FormationBatch:
                                         c.near_miss_radius, c.near_miss_cost)  # fmt: skip
             if self._filter_on:
                 self.safety = safety_rec(c.cbf, c.safety_radius, self.gains, self._scale, self.limits)
-        observe(self.y, self.t, self.world, self.gains.a, self.seen, idx)
-        self._perceive(idx, True)
+        self._observe(idx, True)
 
     # ------------------------------------------------------------------ stepping
     def step(self, actions):
@@ -280,8 +277,7 @@ class FormationBatch:
         )  # fmt: skip
         self.t += self.config.control_dt
         self.steps += 1
-        observe(self.y, self.t, self.world, self.gains.a, self.seen)
-        self._perceive(self._all, False)
+        self._observe(self._all, False)
         out = outcome_buffers(B, N)
         outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,
                 self.max_steps, self.reward_rec, out, self.done)  # fmt: skip

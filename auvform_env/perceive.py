@@ -64,8 +64,10 @@ from .dynamics import jit_wrap_angle
 from .formation import formation_error_cs, slot
 from .observe import OBS_DIM as OBS_DIM_V1
 from .observe import OBS_HIGH as OBS_HIGH_V1
+from .observe import OBS_LOW as OBS_LOW_V1
 from .observe import OBS_NAMES as OBS_NAMES_V1
-from .observe import PARALLEL_MIN_ENVS
+from .observe import PARALLEL_MIN_ENVS, observe_envs
+from .sensing import run_sensors
 
 LAYOUTS = (1, 2)
 MAX_NEIGHBOURS = 64
@@ -176,13 +178,14 @@ def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader):
 
 
 @jitable
-def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range,
+def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range,
                    half_fov):  # fmt: skip
     """Layout 2 for the envs envs[i0:i1] after the world step (or a reset) and the sensors' step.
 
-    mode: 0 ideal, 1 scanner, 2 acoustic, 3 scanner + acoustic. ``obs_v1`` is layout 1 of the same state
-    (:func:`auvform_env.observe.observe`), copied under ideal sensing so that both layouts agree bit for bit.
-    Envs whose state is not finite keep their previous observation.
+    mode: 0 ideal, 1 scanner, 2 acoustic, 3 scanner + acoustic. ``obs_v1`` is layout 1 of the same state and
+    ``hcs`` the cos/sin of every heading (:func:`auvform_env.observe.observe_envs`, just before); layout 1 is
+    copied under ideal sensing so that both layouts agree bit for bit. Envs whose state is not finite keep their
+    previous observation.
     """
     scan_on = mode == 1 or mode == 3
     ac_on = mode == 2 or mode == 3
@@ -210,14 +213,14 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
             veh = ps.veh[b]
             for m in range(n + 1):
                 p = 6 * m
-                cm, sm = np.cos(y[b, p + 2]), np.sin(y[b, p + 2])
+                cm, sm = hcs[b, m, 0], hcs[b, m, 1]
                 veh[0, m], veh[1, m] = y[b, p], y[b, p + 1]
                 veh[2, m] = cm * y[b, p + 3] - sm * y[b, p + 4]
                 veh[3, m] = sm * y[b, p + 3] + cm * y[b, p + 4]
         for j in range(n):
             o = 6 + 6 * j
             xj, yj, pj, uj, vj = y[b, o], y[b, o + 1], y[b, o + 2], y[b, o + 3], y[b, o + 4]
-            cj, sj = np.cos(pj), np.sin(pj)
+            cj, sj = hcs[b, j + 1, 0], hcs[b, j + 1, 1]
             vxj, vyj = cj * uj - sj * vj, sj * uj + cj * vj  # own earth-frame velocity
             ob = ps.obs[b, j]
             # ------------------------------------------------ the leader estimate and the formation block
@@ -380,36 +383,58 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, reset, envs, mode, sensed, ps
                     _write_neighbour(ob, k, ps.sc_p[b, j, pick, 0] - xj, ps.sc_p[b, j, pick, 1] - yj,
                                      vx - vxj if known else 0.0, vy - vyj if known else 0.0, cj, sj,
                                      ps.sc_id[b, j, pick] == 0)  # fmt: skip
-            for q in range(ob.shape[0]):
+            # under ideal sensing the formation block is layout 1's, clipped to the same bounds already
+            for q in range(NB0 if mode == 0 else 0, ob.shape[0]):
                 ob[q] = min(max(ob[q], lo[q]), hi[q])
 
-
-def _perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov, n_chunks):
-    """:func:`_perceive_envs` over ``envs`` in ``n_chunks`` contiguous chunks, one compiled call per chunk.
-
-    The body is a function of its own because numba's parfor pass drops writes to arrays reached through a
-    NamedTuple inside a ``prange`` body (numba issues #5872, #7135, #10338: ``ps.lead[b, j, 0] = x`` had no effect,
-    so under sensing no leader estimate or scan was ever held in batches of >= 64 envs on several threads); a
-    call is opaque to that pass, as in :mod:`auvform_env.sensing` and :mod:`auvform_env.world`.
-    """
-    n_envs = envs.shape[0]
-    for c in prange(n_chunks):
-        _perceive_envs(c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks, y, t, slots, a, finite, reset, envs, mode,
-                       sensed, ps, obs_v1, lo, hi, max_range, half_fov)  # fmt: skip
-
-
-_perceive_serial = kernel(_perceive)
-_perceive_parallel = parallel_kernel(renamed(_perceive, "_perceive_parallel"))
 
 MODE_CODES = {"ideal": 0, "scanner": 1, "acoustic": 2, "scanner+acoustic": 3}
 
 
-def perceive(y, t, slots, a, finite, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov) -> None:
-    """:func:`_perceive` on the listed envs (int64 array); large batches on every numba thread (same result)."""
+def _sense_perceive(y, t, slots, a, lo1, hi1, seen, sense_on, sP, sst, snz, sensed, perceive_on, mode, ps, lo, hi,
+                    max_range, half_fov, reset, envs, n_chunks):  # fmt: skip
+    """What the true state says (:func:`~auvform_env.observe.observe_envs`), then the sensors
+    (:func:`~auvform_env.sensing.step_sensing`'s body) and layout 2 (:func:`_perceive_envs`), env by env in one
+    parallel region: three regions per step cost three thread hand-overs, each a time slice on a loaded machine,
+    and three passes over the state. The order within an env is the order of the three separate kernels, so the
+    result is theirs bit for bit. Layout 1's table of the true state is written only under ideal sensing (mode 0),
+    the one mode that reads it.
+
+    The three bodies are compiled functions of their own, called once per chunk, because numba's parfor pass
+    drops writes to arrays reached through a NamedTuple inside a ``prange`` body (numba issues #5872, #7135,
+    #10338: ``ps.lead[b, j, 0] = x`` had no effect, so under sensing no leader estimate or scan was ever held in
+    batches of >= 64 envs on several threads); a call is opaque to that pass.
+    """
+    n_envs = envs.shape[0]
+    for c in prange(n_chunks):
+        i0, i1 = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
+        observe_envs(i0, i1, y, t, slots, a, lo1, hi1, seen, envs, mode == 0)
+        if sense_on:
+            run_sensors(envs, i0, i1, t, y, reset, sP, sst, snz, sensed)
+        if perceive_on:
+            _perceive_envs(i0, i1, y, t, slots, a, seen.finite, seen.heading_cs, reset, envs, mode, sensed, ps,
+                           seen.obs, lo, hi, max_range, half_fov)  # fmt: skip
+
+
+_sense_perceive_serial = kernel(_sense_perceive)
+_sense_perceive_parallel = parallel_kernel(renamed(_sense_perceive, "_sense_perceive_parallel"))
+
+
+def sense_and_perceive(y, t, slots, a, seen, sensing, ps, perceive_on, reset, envs, lo, hi, max_range,
+                       half_fov) -> None:  # fmt: skip
+    """After a world step (or a reset of ``envs``): what the true state says
+    (:func:`~auvform_env.observe.observe_envs`), the sensors' step of ``sensing`` (a
+    :class:`~auvform_env.sensing.Sensing`; nothing in ideal mode) and, with ``perceive_on``, layout 2
+    (:func:`_perceive_envs`), fused into one compiled call (:func:`_sense_perceive`); large batches on every
+    numba thread (the same result)."""
+    if sensing.active:
+        sensing.refill()
+    mode = MODE_CODES[sensing.spec.mode]
     threads = get_num_threads() if len(envs) >= PARALLEL_MIN_ENVS else 1
-    fn = _perceive_parallel if threads > 1 else _perceive_serial
-    fn(y, t, slots, a, finite, bool(reset), envs, mode, sensed, ps, obs_v1, lo, hi, max_range, half_fov, threads)
+    fn = _sense_perceive_parallel if threads > 1 else _sense_perceive_serial
+    fn(y, t, slots, a, OBS_LOW_V1, OBS_HIGH_V1, seen, sensing.active, sensing.rec, sensing.state, sensing.noise,
+       sensing.out, bool(perceive_on), mode, ps, lo, hi, max_range, half_fov, bool(reset), envs, threads)  # fmt: skip
 
 
 __all__ = ["LAYOUTS", "MAX_NEIGHBOURS", "LEADER_FIELDS", "NEIGHBOUR_FIELDS", "ObsLayout", "Perception",
-           "perception_buffers", "perceive", "MODE_CODES"]  # fmt: skip
+           "perception_buffers", "sense_and_perceive", "MODE_CODES"]  # fmt: skip

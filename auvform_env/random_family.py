@@ -17,7 +17,7 @@ from . import validate as V
 from ._jit import kernel
 from .params import Gains, VehicleParams
 from .references import PAPER_PATHS, PATHS
-from .scenarios import Disturbance, ParamChange, Scenario, Slot
+from .scenarios import Disturbance, ParamChange, Scenario, Slot, trusted
 
 
 @dataclass(frozen=True)
@@ -117,15 +117,19 @@ def slot_speed_max(name: str, duration: float, rho, bear) -> np.ndarray:
 
 
 @kernel
-def _first_layout(rho, bear, gap, flyable):
-    """Index of the first candidate layout (rows of rho, bear) that is ``flyable`` and whose slots keep
-    ``gap`` from each other and from the leader, or -1."""
+def _first_layout(rho, bear, gap, terms, speed_max):
+    """Index of the first candidate layout (rows of rho, bear) whose slots keep ``gap`` from each other and from
+    the leader and are flyable, or -1.
+
+    Flyable: every slot's peak speed on the path, :func:`slot_speed_max` on the path's ``terms``
+    (:func:`_speed_terms`), is at most ``speed_max`` (m/s; inf: every layout is). It is computed only for the
+    candidates that keep the gap, in order, which is the same first index as testing every candidate (both
+    tests must hold): about one candidate in the usual case instead of SLOT_TRIES.
+    """
     g2 = gap * gap
     n = rho.shape[1]
     x, y = np.empty(n), np.empty(n)
     for k in range(rho.shape[0]):
-        if not flyable[k]:
-            continue
         ok = True
         for i in range(n):
             x[i], y[i] = rho[k, i] * np.cos(bear[k, i]), rho[k, i] * np.sin(bear[k, i])
@@ -134,6 +138,15 @@ def _first_layout(rho, bear, gap, flyable):
                 ok = ok and (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 >= g2
             if not ok:
                 break
+        if ok and speed_max < np.inf:
+            for i in range(n):
+                c1, c2 = -2.0 * rho[k, i] * np.sin(bear[k, i]), rho[k, i] * rho[k, i]
+                peak = -np.inf
+                for g in range(terms.shape[1]):
+                    peak = max(peak, terms[0, g] + c1 * terms[1, g] + c2 * terms[2, g])
+                if not (np.sqrt(max(peak, 0.0)) <= speed_max):
+                    ok = False
+                    break
         if ok:
             return k
     return -1
@@ -177,18 +190,14 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     rho = rng.uniform(*spec.rho_range, size=(SLOT_TRIES, n))
     bear = rng.uniform(-math.pi, math.pi, size=(SLOT_TRIES, n))
     u_max = _surge_limit(limits)
-    if math.isfinite(u_max):
-        flyable = (slot_speed_max(name, spec.duration, rho, bear) <= FEASIBLE_SPEED_FRACTION * u_max).all(axis=1)
-    else:
-        flyable = np.ones(SLOT_TRIES, dtype=bool)
     gap = max(float(spec.min_slot_gap), float(safety_gap))
-    k = _first_layout(rho, bear, gap, flyable)
+    k = _first_layout(rho, bear, gap, _speed_terms(name, float(spec.duration)), FEASIBLE_SPEED_FRACTION * u_max)
     if k >= 0:
         rho, bear = rho[k], bear[k]
     else:
         rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], gap), gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
-    slots = tuple(Slot(float(r), float(b), kappa) for r, b in zip(rho, bear))
+    slots = tuple(trusted(Slot, rho_d=float(r), phibar=float(b), kappa=kappa, omega_s=0.0) for r, b in zip(rho, bear))
     x0, y0, p0 = start
     d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
     lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
@@ -212,10 +221,12 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
         pch = (ParamChange(t0, _on_grid(t0 + rng.uniform(2.0, 10.0)), (("m11", f), ("m22", f), ("m33", f))),)
     cur_a = rng.uniform(-math.pi, math.pi)
     cur = rng.uniform(0, spec.current_max)
-    return Scenario(
-        "random", "random formation", path, slots, lead, tuple(fol), duration=spec.duration, disturbances=dist,
-        param_changes=pch, current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits,
-        vehicle=_VEHICLE, gains=_GAINS,
+    # every value is drawn within the validated spec's ranges: the record's checks are skipped (scenarios.trusted)
+    return trusted(
+        Scenario, name="random", description="random formation", path=path, slots=slots, leader0=lead,
+        followers0=tuple(fol), duration=float(spec.duration), disturbances=dist, param_changes=pch,
+        current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits, vehicle=_VEHICLE, gains=_GAINS,
+        figure="",
     )  # fmt: skip
 
 

@@ -174,6 +174,24 @@ class Scenario:
         }
 
 
+def trusted(cls, **values):
+    """An instance of the frozen record ``cls`` from ``values`` (every field, already in canonical form) without
+    running its ``__post_init__`` checks.
+
+    For builders whose values are valid by construction: the random family draws from ranges its own validated
+    :class:`~auvform_env.random_family.RandomSpec` sets, once per episode reset, and the checks of one
+    five-follower scenario cost more than drawing it (about 40 of 80 us). ``tests/test_scenarios.py`` checks
+    that checked construction of the same values succeeds and gives an equal record.
+    """
+    missing = [f for f in cls.__dataclass_fields__ if f not in values]
+    if missing:
+        raise ValueError(f"trusted({cls.__name__}): every field is needed, missing {missing}")
+    obj = object.__new__(cls)
+    for k, v in values.items():
+        object.__setattr__(obj, k, v)
+    return obj
+
+
 def _start(path: Path):
     x, y, phi = path.reference(np.array(0.0))[:3]
     return float(x), float(y), float(phi)

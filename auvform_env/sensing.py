@@ -462,7 +462,7 @@ def _measure(dx, dy, dphi, c, s, n1, n2, n3, sig_r0, sig_rf, sig_b, sig_h, rng, 
 
 
 @jitable
-def _run_envs(envs, lo, hi, t, y, reset, P, st, nz, out):
+def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
     """One control step of the sensors of envs[lo:hi] (a compiled function of its own, called once per thread's
     chunk: numba's parfor pass takes forever over this body inside a prange loop, and one call per env costs
     more than the work, by the reference counting of the ~30 arrays of the records)."""
@@ -611,7 +611,7 @@ def _step_sensing(t, y, envs, reset, P, st, nz, out, n_chunks):
     """
     n_envs = envs.shape[0]
     for c in prange(n_chunks):
-        _run_envs(envs, c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks, t, y, reset, P, st, nz, out)
+        run_sensors(envs, c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks, t, y, reset, P, st, nz, out)
 
 
 _step_serial = kernel(_step_sensing)
@@ -668,12 +668,16 @@ class Sensing:
         nz.scan_cur[:] = nz.normal.shape[1]
         nz.msg_cur[:] = nz.uniform.shape[1]
 
-    def _run(self, t, y, envs, reset):
-        if not self.active:
-            return
+    def refill(self) -> None:
+        """Top up the noise blocks (:func:`refill_noise`): the precondition of a step of the kernel."""
         if self._scan_rngs is None:
             raise RuntimeError("Sensing.seed(rngs) must be called before reset/step")
         refill_noise(self.noise, self._scan_rngs, self._msg_rngs)
+
+    def _run(self, t, y, envs, reset):
+        if not self.active:
+            return
+        self.refill()
         step_sensing(t, y, envs, reset, self.rec, self.state, self.noise, self.out)
 
     def reset(self, t, y, envs=None) -> None:

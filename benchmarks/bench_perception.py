@@ -10,8 +10,9 @@ Prints:
     Targets: sensed / ideal >= 0.70, ours / VMAS >= 3.
 (b) K = 3 at N in (5, 16, 64): the cost of the O(N^2) neighbour selection and scan, the same three sides.
 (c) where a sensed step's time goes, per kernel (ms per step, the batch's calls timed one by one): the world
-    integration, layout 1 (``observe``), the sensors (noise refill and ``step_sensing``), layout 2
-    (``perceive``), rewards and ends (``outcome``), the rest (action checks, info copies, resets). It runs at
+    integration, the noise refill (draws), the one perception kernel (``sense_and_perceive``: the true errors,
+    the sensors and layout 2), rewards and ends (``outcome``), resets of ended envs (``reset_envs``, with their
+    own perception calls), the rest (action checks, info copies). It runs at
     least ``--profile-steps`` steps and long enough for two refills of the scanner's noise blocks (3 N^2 normals
     per env and scan, drawn ``batch.noise_block(B, N)`` scans at a time): the windows of (a) and (b) may hold
     fewer steps than one refill cycle and then leave its cost out of the sensed rate; (c) shows its share.
@@ -104,18 +105,33 @@ def table_b(B, Ns, sec, rep):
 
 
 class Timed:
-    """Wraps a module-level function, accumulating its wall time (s) and call count."""
+    """Wraps a function (a module's or an instance's attribute), accumulating its wall time (s), also per outer
+    Timed call it ran inside (:meth:`inside`)."""
 
-    def __init__(self, module, name):
-        self.module, self.name, self.fn = module, name, getattr(module, name)
+    running: list = []
+
+    def __init__(self, owner, name):
+        self.module, self.name, self.fn = owner, name, getattr(owner, name)
         self.total = 0.0
-        setattr(module, name, self)
+        self.within = {}
+        setattr(owner, name, self)
 
     def __call__(self, *args, **kwargs):
         t0 = time.perf_counter()
-        out = self.fn(*args, **kwargs)
-        self.total += time.perf_counter() - t0
+        Timed.running.append(self)
+        try:
+            out = self.fn(*args, **kwargs)
+        finally:
+            Timed.running.pop()
+        dt = time.perf_counter() - t0
+        self.total += dt
+        for outer in Timed.running:
+            self.within[id(outer)] = self.within.get(id(outer), 0.0) + dt
         return out
+
+    def inside(self, outer) -> float:
+        """Time of this function's calls made while ``outer`` was running."""
+        return self.within.get(id(outer), 0.0)
 
     def restore(self):
         setattr(self.module, self.name, self.fn)
@@ -141,9 +157,8 @@ def profile(B, N, min_steps):
     per_scan = round(1.0 / (cfg.sensing.scanner.rate_hz * cfg.control_dt))
     refill_every = batch.sensing.noise.normal.shape[1] - sensing_mod.RESERVE + 1  # scans
     steps = max(min_steps, 2 * refill_every * per_scan + per_scan)
-    names = [(batch_mod, "advance"), (batch_mod, "advance_parallel"), (batch_mod, "observe"),
-             (sensing_mod, "refill_noise"), (sensing_mod, "step_sensing"), (batch_mod, "perceive"),
-             (batch_mod, "outcome")]  # fmt: skip
+    names = [(batch_mod, "advance"), (batch_mod, "advance_parallel"), (sensing_mod, "refill_noise"),
+             (batch_mod, "sense_and_perceive"), (batch_mod, "outcome"), (batch, "reset_envs")]  # fmt: skip
     timers = [Timed(m, n) for m, n in names]
     try:
         t0 = time.perf_counter()
@@ -153,10 +168,13 @@ def profile(B, N, min_steps):
     finally:
         for tm in timers:
             tm.restore()
-    parts = {"world (advance)": timers[0].total + timers[1].total, "layout 1 (observe)": timers[2].total,
-             "noise refill (draws)": timers[3].total, "step_sensing": timers[4].total,
-             "layout 2 (perceive)": timers[5].total, "outcome": timers[6].total}  # fmt: skip
-    parts["rest (checks, info, resets)"] = total - sum(parts.values())
+    # the perception kernel runs inside reset_envs too: a reset's share is its own, the kernel's the steps'
+    perception = timers[3].total - timers[3].inside(timers[5])
+    refill = timers[2].total - timers[2].inside(timers[5])
+    parts = {"world (advance)": timers[0].total + timers[1].total, "noise refill (draws)": refill,
+             "perception (true errors, sensors, layout 2; one kernel)": perception - refill,
+             "outcome": timers[4].total, "resets (reset_envs)": timers[5].total}  # fmt: skip
+    parts["rest (checks, info)"] = total - sum(parts.values())
     ms = 1e3 / steps
     block = batch.sensing.noise.normal.shape[1]
     print(f"    N = {N} ({steps} steps, noise block {block} scans): {total * ms:.2f} ms per step = " + ", ".join(

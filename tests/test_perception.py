@@ -615,24 +615,41 @@ def test_pickle_round_trip_with_sensing(mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_parallel_perceive_kernel_equals_serial(mode):
-    """The parallel build of the perception kernel (chunks of envs, any chunk count, any thread count) keeps the
-    same buffers as the serial one that a small batch uses: a regression test of the lost writes to NamedTuple
-    arrays inside numba's prange (leader estimates were never held in batches of >= 64 envs on 2 threads)."""
+def test_parallel_perception_kernel_equals_serial(mode, monkeypatch):
+    """The parallel build of the fused perception kernel (true-state errors, sensors, layout 2; chunks of envs, any
+    chunk count, any thread count) keeps the same buffers as the serial one that a small batch uses: a regression
+    test of the lost writes to NamedTuple arrays inside numba's prange (leader estimates were never held in batches
+    of >= 64 envs on 2 threads)."""
+    import pickle
+
     from auvform_env import perceive as P
 
-    batch = make_batch("random", 6, sensing=mode, random={"n_followers": 4})
-    shadow = {}
-    for reset in run(batch, 300):
-        envs = np.flatnonzero(reset) if reset.any() else batch._all
-        for chunks in (1, 2, 5):
-            if reset.all():
-                shadow[chunks] = P.perception_buffers(batch.num_envs, batch.n, 3)
-            P._perceive_parallel(batch.y, batch.t, batch.world.slots, batch.gains.a, batch.seen.finite,
-                                 bool(reset.any()), envs, batch._sense_mode, batch.sensing.out, shadow[chunks],
-                                 batch.seen.obs, batch._obs_lo, batch._obs_hi, *batch._nb_geom, chunks)  # fmt: skip
-            for name, mine in zip(P.Perception._fields, shadow[chunks]):
-                assert mine.tobytes() == getattr(batch.perceived, name).tobytes(), (name, chunks)
+    def buffers(b):
+        recs = (b.perceived, b.seen, b.sensing.out, b.sensing.state, b.sensing.noise)
+        return [(type(r).__name__, f, a.tobytes()) for r in recs for f, a in zip(r._fields, r)]
+
+    serial = make_batch("random", 6, sensing=mode, random={"n_followers": 4})
+    serial.reset(seed=0)
+    twins = {c: pickle.loads(pickle.dumps(serial)) for c in (2, 5)}
+    resets = 0
+    monkeypatch.setattr(P, "PARALLEL_MIN_ENVS", 1)
+    rng = np.random.default_rng(11)
+    for k in range(300):
+        a = rng.uniform(-1, 1, (serial.num_envs, serial.n, 3))
+        with monkeypatch.context() as m:
+            m.setattr(P, "PARALLEL_MIN_ENVS", 10**9)  # the serial build
+            _, _, term, trunc, _ = serial.step(a.copy())
+            ended = term | trunc
+            if ended.any():
+                serial.reset_envs(ended)
+                resets += 1
+        for chunks, twin in twins.items():
+            monkeypatch.setattr(P, "get_num_threads", lambda c=chunks: c)
+            twin.step(a.copy())
+            if ended.any():
+                twin.reset_envs(ended)
+            assert buffers(twin) == buffers(serial), (chunks, k)
+    assert resets > 0  # the reset path was compared too
 
 
 @pytest.mark.parametrize("mode", ["scanner", "scanner+acoustic"])

@@ -234,3 +234,45 @@ def test_empty_limits_string_is_rejected_not_defaulted():
 
     with pytest.raises(ValueError, match="limits must be one of"):
         simulate("F1", limits="", duration=0.01)
+
+
+def _field_types(rec):
+    """Every field's value type, recursively through tuples and records (what checked construction normalises)."""
+    import dataclasses
+
+    def walk(v):
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return (type(v).__name__, tuple((f.name, walk(getattr(v, f.name))) for f in dataclasses.fields(v)))
+        if isinstance(v, (tuple, list)):
+            return (type(v).__name__, tuple(walk(x) for x in v))
+        return type(v).__name__
+
+    return walk(rec)
+
+
+@pytest.mark.parametrize("limits", ["none", "realistic"])
+def test_random_family_records_equal_checked_construction(limits):
+    """random_scenario builds its records with scenarios.trusted (no checks): the same values must pass every
+    check of checked construction and give an equal record with the same value types."""
+    import dataclasses
+
+    from auvform_env.random_family import RandomSpec, random_scenario
+    from auvform_env.scenarios import Scenario, Slot
+
+    specs = [RandomSpec(n_followers=n, disturbance_prob=p, mass_change_prob=p, time_varying_prob=p)
+             for n, p in ((1, 0.0), (3, 0.5), (5, 1.0), (8, 1.0))]  # fmt: skip
+    rng = np.random.default_rng(7)
+    for spec in specs:
+        for _ in range(50):
+            s = random_scenario(rng, spec, limits, 0.3)
+            checked = Scenario(**{f.name: getattr(s, f.name) for f in dataclasses.fields(Scenario)})
+            checked = dataclasses.replace(checked, slots=tuple(Slot(**dataclasses.asdict(x)) for x in s.slots))
+            assert checked == s
+            assert _field_types(checked) == _field_types(s)
+
+
+def test_trusted_needs_every_field():
+    from auvform_env.scenarios import Slot, trusted
+
+    with pytest.raises(ValueError, match="omega_s"):
+        trusted(Slot, rho_d=1.0, phibar=0.0, kappa=0.0)
