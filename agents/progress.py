@@ -26,6 +26,18 @@ def is_terminal(stream=None) -> bool:
         return False
 
 
+PROGRESS_MODES = ("auto", "bar", "lines")
+"""``TrainConfig.progress_bar``: the engine's live bar on a terminal and status lines elsewhere, always the bar,
+or always the lines"""
+
+
+def shows_bar(mode: str, stream=None) -> bool:
+    """Whether a run with ``progress_bar=mode`` shows the engine's live bar (else :class:`StatusLine` lines)."""
+    if mode not in PROGRESS_MODES:
+        raise ValueError(f"progress_bar must be one of {', '.join(PROGRESS_MODES)}, got {mode!r}")
+    return mode == "bar" or (mode == "auto" and is_terminal(stream))
+
+
 def format_duration(seconds: float) -> str:
     """``2m37s``, ``1h04m``, ``45s``; ``?`` when unknown."""
     if not math.isfinite(seconds) or seconds < 0:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -13,8 +14,9 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
 
 from agents import evaluate as ev  # noqa: E402
+from agents.engines.common import held_out_scores  # noqa: E402
 from agents.policy import NumpyPolicy, export_policy  # noqa: E402
-from agents.train import TrainConfig, build_env, residual_action, rollout_batch, train  # noqa: E402
+from agents.train import TrainConfig, build_env, residual_action, train  # noqa: E402
 from auvform_env.config import EnvConfig  # noqa: E402
 from auvform_env.perceive import ObsLayout  # noqa: E402
 from baselines.brains import LyapunovFollower  # noqa: E402
@@ -53,14 +55,23 @@ EASY = {"offset_range": [0.3, 1.0], "leader_offset_range": [0.0, 0.3], "disturba
         "mass_change_prob": 0.0, "time_varying_prob": 0.0, "current_max": 0.0}  # fmt: skip
 
 
+class _ZeroAction:
+    def reset(self, seed=None):
+        pass
+
+    def act(self, obs):
+        return np.zeros((len(obs), 3), dtype=np.float32)
+
+
 def test_short_ppo_holds_the_formation(tmp_path):
     """A ~15 s PPO run on one follower starting 0.3-1 m from its slot (random paths and slots, no disturbances,
     6 s episodes) holds the slot: steady RMS |e_xy| over the last third, on 16 held-out scenarios.
 
-    Measured with the default observation (layout 2, 37 floats), 100 k decisions, seed 0: mean 0.49 m, worst
-    1.33 m (seed 1: 0.52 / 1.24 m, on the random family with feasible slot speeds); 60 k decisions, as with
-    layout 1 before, are not enough on that family (0.94 / 2.04 m). Zero or random actions drift to 6.8 m (some
-    lose the formation), the three-input law 0.04 m.
+    Measured with the default observation (layout 2, 37 floats), 100 k decisions, seed 0: mean 0.48 m, worst
+    1.25 m, scored like ``auvform evaluate`` (the held-out path of agents.engines.common); before that, with the
+    RMS of the per-step errors: seed 0 0.49 / 1.33 m, seed 1 0.52 / 1.24 m, on the random family with feasible
+    slot speeds; 60 k decisions, as with layout 1 before, are not enough on that family (0.94 / 2.04 m). Zero or
+    random actions drift to 6.7 m (some lose the formation), the three-input law 0.04 m.
     """
     cfg = TrainConfig(scenario="random", n_followers=1, random_options=EASY, duration=6.0, num_scenarios=16,
                       total_timesteps=100_000, n_steps=40, batch_size=640, n_epochs=10, gamma=0.95, action_repeat=5,
@@ -68,9 +79,9 @@ def test_short_ppo_holds_the_formation(tmp_path):
                       checkpoint_every=0, seed=0, out_dir=str(tmp_path / "ppo"), eval_seeds=(3,))  # fmt: skip
     run = train(cfg)
     pol = NumpyPolicy.load(os.path.join(run, "policy.npz"), config=cfg.env_config())
-    ec = cfg.env_config()
-    _, e_pol = rollout_batch(pol.act, ec, 16, 123)
-    _, e_zero = rollout_batch(lambda o: np.zeros((len(o), 3)), ec, 16, 123)
+    held_out = dataclasses.replace(cfg, eval_seeds=(123,), eval_scenarios=16)  # one follower: per-follower rows
+    e_pol = np.array([r["steady_rms_m"] for r in held_out_scores(pol, held_out)])
+    e_zero = np.array([r["steady_rms_m"] for r in held_out_scores(_ZeroAction(), held_out)])
     print("steady RMS |e_xy|: trained mean", np.mean(e_pol), "max", np.max(e_pol), "zero action", np.nanmean(e_zero))
     assert np.all(np.isfinite(e_pol))  # no episode ended early
     assert np.mean(e_pol) < 1.0 and np.max(e_pol) < 2.0, (np.mean(e_pol), np.max(e_pol))

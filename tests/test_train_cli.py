@@ -4,6 +4,7 @@ to monitor.csv and continues the step count; ``--scenario-file`` trains on a TOM
 from __future__ import annotations
 
 import csv
+import dataclasses
 import importlib.util
 import json
 import os
@@ -196,3 +197,181 @@ def test_train_on_a_scenario_file(tmp_path, capsys):
     bad.write_text("name = 'x'\n[[slots]]\nrho_d = -1.0\n")
     rc, _, err = _run_cli(args + ["--scenario-file", str(bad), "--out", str(tmp_path / "r2")], capsys)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "bad.toml" in err, err
+
+
+def test_a_run_off_a_terminal_prints_status_lines(tmp_path, capsys):
+    """stdout is not a terminal under pytest: progress 'auto' prints a status line at the first rollout boundary
+    past every --status-every steps (rollouts of 64 here) and one at the end, then the wall time."""
+    rc, out, err = _run_cli(TINY_ARGS + ["--total-timesteps", "320", "--status-every", "128",
+                                         "--out", str(tmp_path / "run")], capsys)  # fmt: skip
+    assert rc == 0, err
+    lines = out.splitlines()
+    status = [x for x in lines if x.startswith("train: ")]
+    assert [int(x.split()[1].split("/")[0].replace(",", "")) for x in status] == [128, 256, 320], status
+    assert all("/320 steps" in x and "steps/s" in x and "left" in x for x in status)
+    assert status[-1].startswith("train: 320/320 steps (100%)") and "held-out steady RMS" in status[-1]
+    assert lines[-1].startswith("run ") and lines[-1].endswith("s wall this session")
+    rc, out, _ = _run_cli(TINY_ARGS + ["--total-timesteps", "64", "--status-every", "0",
+                                       "--out", str(tmp_path / "quiet")], capsys)  # fmt: skip
+    assert rc == 0 and not [x for x in out.splitlines() if x.startswith("train: ")]
+
+
+def _field_docs(cls):
+    """Field name -> the docstring under it, whitespace collapsed (what tyro shows as its help)."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+
+
+def test_help_lists_every_field_with_its_doc(capsys):
+    import re
+
+    with pytest.raises(SystemExit) as exc:
+        tr.main(["--help"])
+    assert exc.value.code == 0
+    text = " ".join(re.sub("[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
+    docs = {**_field_docs(tr.TrainConfig), **{k: v for k, v in _field_docs(tr.TrainArgs).items() if k != "config"}}
+    assert len(docs) == len(dataclasses.fields(tr.TrainConfig)) + len(dataclasses.fields(tr.TrainArgs)) - 1
+    for name, doc in docs.items():
+        assert re.search(f"--{name.replace('_', '-')}[ ,]", text), name  # a bool: --single, --no-single
+        assert " ".join(doc.split()[:6]) in text, (name, doc)
+
+
+def test_numbers_are_written_as_before():
+    args = tr.parse_args(["--total-timesteps", "2.5e6", "--eval-seeds", "1e4,2", "--net-arch", "32,32",
+                          "--log-std-init", "-1.6", "--random-options", '{"disturbance_prob": 0.5}',
+                          "--out", "r"])  # fmt: skip
+    cfg = args.config
+    assert (cfg.total_timesteps, cfg.eval_seeds, cfg.net_arch) == (2_500_000, (10_000, 2), (32, 32))
+    assert cfg.log_std_init == -1.6
+    assert cfg.random_options == {"disturbance_prob": 0.5} and cfg.out_dir == "r"
+    assert tr.parse_args(["--out-dir", "s"]).config.out_dir == "s"
+
+
+def test_the_makefile_policies_commands_parse():
+    import shlex
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = open(os.path.join(root, "Makefile")).read().replace("\\\n", " ")
+    commands = [line.split("-m agents.train", 1)[1] for line in text.splitlines() if "-m agents.train" in line]
+    assert len(commands) == 4
+    for cmd in commands:
+        cfg = tr.parse_args(shlex.split(cmd)).config
+        assert cfg.total_timesteps >= 1_000_000 and cfg.action_repeat == 5 and cfg.out_dir.startswith("runs/"), cmd
+    assert cfg.residual and cfg.random_options["mass_factor_range"] == [1.0, 16.0]
+
+
+def test_an_older_config_json_still_loads():
+    new = ("engine", "algorithm", "num_env_runners", "address", "status_every")
+    old = {k: v for k, v in tr.TrainConfig().to_json().items() if k not in new}
+    old["progress_bar"] = False  # a bool before the status lines
+    cfg = tr.TrainConfig.from_json(old)
+    assert (cfg.engine, cfg.algorithm, cfg.progress_bar, cfg.status_every) == ("sb3", "ppo", "lines", 100_000)
+    assert tr.TrainConfig.from_json({**old, "progress_bar": True}).progress_bar == "bar"
+
+
+def test_an_engine_that_cannot_run_here_is_one_line(tmp_path, capsys, monkeypatch):
+    from agents import engines
+
+    missing = dataclasses.replace(engines.ENGINES["rllib"], requires=("auvform_test_no_such_module",))
+    monkeypatch.setitem(engines.ENGINES, "rllib", missing)
+    monkeypatch.setattr(tr, "train", lambda *a, **k: pytest.fail("training started"))
+    rc, out, err = _run_cli(["--engine", "rllib", "--out", str(tmp_path / "run")], capsys)
+    assert rc == 2 and out == "" and not (tmp_path / "run").exists()
+    assert err == ('python -m agents.train: error: engine rllib needs the rllib extra (pip install "auvform[rllib]"): '
+                   "No module named 'auvform_test_no_such_module'\n")  # fmt: skip
+
+
+def test_an_algorithm_whose_module_is_missing_is_one_line(tmp_path, capsys, monkeypatch):
+    from agents import algorithms
+
+    missing = dataclasses.replace(algorithms.ALGORITHMS["mappo"], wrap_env="agents.no_such_mappo:wrap_env")
+    monkeypatch.setitem(algorithms.ALGORITHMS, "mappo", missing)
+    rc, out, err = _run_cli(["--algorithm", "mappo", "--out", str(tmp_path / "run")], capsys)
+    assert rc == 2 and out == "" and not (tmp_path / "run").exists()
+    assert err.startswith("python -m agents.train: error: algorithm mappo is not available: agents.no_such_mappo"), err
+    assert len(err.splitlines()) == 1
+
+
+def test_a_new_algorithm_is_one_registry_entry_and_its_module(tmp_path, monkeypatch):
+    """An entry naming its env wrapper and policy: the SB3 engine builds both, and the run exports as ever."""
+    from agents import algorithms
+
+    (tmp_path / "tiny_algo.py").write_text(
+        "from stable_baselines3.common.vec_env import VecEnvWrapper\n"
+        "SEEN = []\n"
+        "class Marked(VecEnvWrapper):\n"
+        "    def reset(self):\n"
+        "        return self.venv.reset()\n"
+        "    def step_wait(self):\n"
+        "        return self.venv.step_wait()\n"
+        "def wrap_env(venv, env_config):\n"
+        "    SEEN.append(env_config.layout.dim)\n"
+        "    return Marked(venv)\n"
+        "def policy_kwargs(local_dim, base_kwargs):\n"
+        "    return 'MlpPolicy', {**base_kwargs, 'net_arch': dict(pi=[8], vf=[8])}\n"
+    )  # fmt: skip
+    monkeypatch.syspath_prepend(str(tmp_path))
+    entry = algorithms.Algorithm("tiny", "a test algorithm", wrap_env="tiny_algo:wrap_env",
+                                 policy_kwargs="tiny_algo:policy_kwargs")  # fmt: skip
+    monkeypatch.setitem(algorithms.ALGORITHMS, "tiny", entry)
+    out = tr.train(tr.TrainConfig(algorithm="tiny", total_timesteps=64, out_dir=str(tmp_path / "run"), **TINY))
+    import tiny_algo
+
+    assert tiny_algo.SEEN == [37]
+    from agents.policy import NumpyPolicy
+
+    pol = NumpyPolicy.load(os.path.join(out, "policy.npz"))
+    assert [w.shape for w, _ in pol.weights] == [(8, 37)]
+
+
+def test_held_out_evaluation_is_auvform_evaluates(tmp_path, monkeypatch):
+    """curve.csv's held-out columns come from agents.evaluate's episode runner and scorer: its F1 column is
+    `auvform evaluate --scenarios F1 --seeds 0 --init-noise 0` of the exported policy, to the last digit."""
+    from agents import evaluate as ev
+
+    episodes = []
+    real = ev.score_trajectory
+    monkeypatch.setattr(ev, "score_trajectory", lambda traj, ep: episodes.append(traj.scenario) or real(traj, ep))
+    cfg = tr.TrainConfig(total_timesteps=128, out_dir=str(tmp_path / "run"), residual=True, residual_scale=0.05,
+                         **{**TINY, "eval_f1": True})  # residual: the formation holds, every score is finite
+    out = tr.train(cfg)
+    with open(os.path.join(out, "curve.csv"), newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == tr.CURVE_FIELDS and len(rows) == 1  # eval_every 0: at the end only
+    assert len(episodes) == 2  # the training scenario from eval_seeds[0], and F1
+    monkeypatch.setattr(ev, "score_trajectory", real)
+    f1 = ev.evaluate([f"mine={os.path.join(out, 'policy.npz')}"], ["F1"], [0], init_noise=0.0)[0]
+    assert 0 < float(rows[0]["f1_steady_rms_max"]) == pytest.approx(f1["steady_rms_m"], rel=1e-12)
+    assert float(rows[0]["f1_return_mean"]) == pytest.approx(f1["return_per_follower"], rel=1e-12)
+
+
+def test_held_out_episodes_are_the_training_envs_draws_of_the_eval_seeds():
+    from agents.engines.common import held_out_episodes
+    from auvform_env.batch import FormationBatch
+
+    cfg = tr.TrainConfig(eval_seeds=(10_001, 10_002), eval_scenarios=3, n_followers=2)
+    episodes = held_out_episodes(cfg)
+    assert len(episodes) == 6 and len({seed for _, seed in episodes}) == 6
+    batch = FormationBatch(cfg.env_config(), 3)
+    batch.reset(seed=10_002)
+    assert [s for s, _ in episodes[3:]] == batch.scenarios and all(s.n_followers == 2 for s, _ in episodes)
+    assert held_out_episodes(cfg) == episodes  # deterministic
+
+
+@pytest.mark.parametrize("case", ["fractional timesteps", "unknown flag", "bad JSON", "bad net arch", "zero timesteps"])
+def test_one_line_without_tyros_error_hook(case, tmp_path, capsys, monkeypatch):
+    """The hook is tyro 1.0's private API: without it, tyro's own error box is condensed to the one line."""
+    import contextlib
+    import re
+
+    monkeypatch.setattr(tr, "_tyro_error_hook", contextlib.nullcontext)
+    extra, pattern = USER_ERRORS[case]
+    rc, stdout, err = _run_cli(extra + ["--out", str(tmp_path / "run")], capsys)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("python -m agents.train: error: "), err
+    flag = extra[0].split("=")[0]
+    assert re.search(pattern, lines[0]) or flag in lines[0], lines[0]
