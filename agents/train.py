@@ -47,10 +47,11 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-from agents.engines.common import CURVE_FIELDS, held_out_eval  # noqa: F401 - re-exported: shared by the engines
+from agents.engines.common import CURVE_FIELDS  # noqa: F401 - re-exported: the curve of every engine
 from agents.policy import residual_action  # noqa: F401 - re-exported: numpy only, the exported policy's function
 
 PROG = "python -m agents.train"
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -60,8 +61,9 @@ class TrainConfig:
     """training engine: 'sb3' (stable-baselines3, in-process) or 'rllib' (Ray RLlib, extra 'rllib'; env runners
     in Ray workers, on this machine or a cluster)"""
     algorithm: str = "ppo"
-    """'ppo' (one shared policy, independent critics on each follower's own observation) or 'mappo' (the same
-    actor, a centralised critic that also sees the global state(); auvform_env.global_state)"""
+    """an entry of agents.algorithms: 'ppo' (one shared policy, independent critics on each follower's own
+    observation) or 'mappo' (the same actor, a centralised critic that also sees the global state();
+    auvform_env.global_state)"""
     num_env_runners: int = 0
     """rllib: Ray env-runner workers collecting samples (0: sample in the driver process)"""
     address: str | None = None
@@ -298,7 +300,6 @@ class TrainConfig:
             d["progress_bar"] = "bar" if d["progress_bar"] else "lines"
         allowed = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in allowed})
-
 
 
 def __getattr__(name):
