@@ -344,7 +344,7 @@ def cmd_demo(args, parser):
 
 
 FORWARDED = {
-    "train": ("agents.train", "train a PPO (or residual) follower: auvform train --help"),
+    "train": ("agents.train", "train learned followers (PPO, MAPPO, residual; SB3 or RLlib): auvform train --help"),
     "evaluate": ("agents.evaluate", "run controllers on the same scenarios/seeds: auvform evaluate --help"),
     "report": ("agents.report", "Markdown report of an evaluation: auvform report RUN_DIR"),
 }

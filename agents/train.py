@@ -469,8 +469,10 @@ def parse_args(argv) -> TrainArgs:
     instead. Only ``--help`` lets tyro print (its help); anything else tyro prints is captured, and a refusal
     reported without the hook becomes that box on one line.
     """
-    import tyro
-
+    try:
+        import tyro
+    except ImportError as exc:
+        raise UsageError('the train command line needs tyro, in the rl extra (pip install "auvform[rl]")') from exc
     wants_help = "-h" in argv or "--help" in argv
     printed = io.StringIO()
     try:
