@@ -298,7 +298,10 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str, config=None
     from .sensing_options import to_json
 
     policy = model.policy
-    if getattr(policy, "features_extractor_class", None) is not None:
+    # a MAPPO policy (agents.mappo.MAPPOPolicy): its actor reads the first local_dim entries of the observation;
+    # the export is that actor with the statistics of those entries, the same form as IPPO's
+    local_dim = getattr(policy, "local_dim", None)
+    if local_dim is None and getattr(policy, "features_extractor_class", None) is not None:
         fe = type(policy.features_extractor).__name__
         if fe != "FlattenExtractor":
             raise ValueError(f"only FlattenExtractor policies can be exported, got {fe}")
@@ -317,8 +320,8 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str, config=None
         raise ValueError(f"config's observation layout {layout.version} with {layout.n_neighbours} neighbours has "
                          f"{layout.dim} entries, but the network takes {width}")  # fmt: skip
     if vecnormalize is not None and getattr(vecnormalize, "norm_obs", False):
-        arrays["obs_mean"] = np.asarray(vecnormalize.obs_rms.mean, dtype=np.float64)
-        arrays["obs_var"] = np.asarray(vecnormalize.obs_rms.var, dtype=np.float64)
+        arrays["obs_mean"] = np.asarray(vecnormalize.obs_rms.mean, dtype=np.float64)[:local_dim]
+        arrays["obs_var"] = np.asarray(vecnormalize.obs_rms.var, dtype=np.float64)[:local_dim]
         arrays["obs_clip"] = np.array(float(vecnormalize.clip_obs))
         arrays["obs_eps"] = np.array(float(vecnormalize.epsilon))
     else:
@@ -345,7 +348,7 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str, config=None
         "action_repeat": int(meta.get("action_repeat", tc.get("action_repeat", 1))),
         "activations": acts,
         "package_version": auvform_env.__version__,
-        "algorithm": type(model).__name__,
+        "algorithm": "MAPPO" if local_dim is not None else type(model).__name__,
     }
     arrays["meta"] = np.frombuffer(json.dumps(record, sort_keys=True).encode("utf-8"), dtype=np.uint8)
     d = os.path.dirname(path)

@@ -38,6 +38,9 @@ class FormationVecEnv(VecEnv):
         super().__init__(num_scenarios * self.n, obs_space, act_space)
         self._actions = None
         self._next_seed = None
+        self.record_terminal_state = False
+        """also put the ended env's global state (FormationBatch.state(), before the reset) in each of its
+        followers' info as ``terminal_state`` (agents.mappo's centralised critic bootstraps from it)"""
 
     def seed(self, seed=None):
         self._next_seed = seed
@@ -64,6 +67,7 @@ class FormationVecEnv(VecEnv):
         infos = [{} for _ in range(self.num_envs)]
         if ended.any():
             final = obs.copy()
+            final_state = self.batch.state() if self.record_terminal_state else None
             self.batch.reset_envs(ended)
             obs[ended] = self.batch.obs[ended]
             for b in np.flatnonzero(ended):
@@ -73,6 +77,8 @@ class FormationVecEnv(VecEnv):
                         "TimeLimit.truncated": bool(trunc[b] and not term[b]),
                         "position_error": float(info["position_error"][b, j]),
                     }
+                    if final_state is not None:
+                        infos[b * N + j]["terminal_state"] = final_state[b]
         return obs.reshape(-1, self.layout.dim), rew.reshape(-1).astype(np.float32), np.repeat(ended, N), infos
 
     def close(self):

@@ -423,7 +423,8 @@ def _attach_monitor_file(venv, path: str, append: bool):
 
 
 def build_env(cfg: TrainConfig, monitor_path: str | None = None, append_monitor: bool = False):
-    """Raw FormationVecEnv -> [ResidualVecEnv] -> VecMonitor (true env reward) -> training reward -> (VecNormalize).
+    """Raw FormationVecEnv -> [ResidualVecEnv] -> [action repeat] -> [mappo: + global state] -> VecMonitor (true env
+    reward) -> training reward -> (VecNormalize).
 
     ``append_monitor``: add to an existing ``monitor_path`` (a resumed run) rather than overwrite it.
     """
@@ -438,6 +439,12 @@ def build_env(cfg: TrainConfig, monitor_path: str | None = None, append_monitor:
         venv = make_residual_env(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
     if cfg.action_repeat > 1:
         venv = make_repeat_env(venv, cfg.action_repeat)
+    # --- algorithm mappo (agents.mappo): the critic's agent-specific global state, appended to each observation
+    if cfg.algorithm == "mappo":
+        from agents import mappo
+
+        venv = mappo.wrap_env(venv, ec)
+    # --- end mappo
     venv = VecMonitor(venv)
     if monitor_path is not None:
         _attach_monitor_file(venv, monitor_path, append_monitor)
@@ -494,9 +501,11 @@ def _sb3_act_fn(model, vecnorm, residual: bool, scale: float, env_config, repeat
     base = LyapunovFollower("three-input", config=env_config) if residual else None
     state = {"n": 0, "held": None}
 
+    from agents.mappo import actor_input  # mappo: zero-pads the critic's part, which the actor never reads
+
     def act(obs):
         if state["n"] % repeat == 0:
-            state["held"], _ = model.predict(vecnorm.normalize_obs(obs), deterministic=True)
+            state["held"], _ = model.predict(vecnorm.normalize_obs(actor_input(model, obs)), deterministic=True)
         state["n"] += 1
         a = state["held"]
         if residual:
@@ -649,8 +658,9 @@ def _layout_text(obs_layout: int, n_neighbours: int) -> str:
 
 
 def check_init_from_layout(cfg: TrainConfig) -> None:
-    """ValueError unless ``cfg.init_from``'s run was trained on ``cfg``'s observation layout (the network's input
-    size and the VecNormalize statistics are the layout's). A run without config.json is not checked."""
+    """ValueError unless ``cfg.init_from``'s run was trained with ``cfg``'s algorithm and observation layout (the
+    network's input size and the VecNormalize statistics are the layout's). A run without config.json is not
+    checked."""
     path = os.path.join(cfg.init_from, "config.json")
     if not os.path.exists(path):
         return
@@ -659,6 +669,9 @@ def check_init_from_layout(cfg: TrainConfig) -> None:
             src = TrainConfig.from_json(json.load(fh))
     except (OSError, ValueError, TypeError) as exc:
         raise ValueError(f"--init-from {cfg.init_from}: cannot read its config.json: {exc}") from None
+    if src.algorithm != cfg.algorithm:  # mappo's networks (the critic's input) are not ppo's
+        raise ValueError(f"--init-from {cfg.init_from} was trained with --algorithm {src.algorithm}, this run has "
+                         f"--algorithm {cfg.algorithm}; give the same algorithm")  # fmt: skip
     mine = (cfg.obs_layout, cfg.n_neighbours if cfg.obs_layout == 2 else 0)
     theirs = (src.obs_layout, src.n_neighbours if src.obs_layout == 2 else 0)
     if mine != theirs:
@@ -730,7 +743,14 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
         wall0 = float(state.get("wall_s", 0.0))
     else:
         vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0)
-        model = PPO("MlpPolicy", vecnorm, tensorboard_log=out, **_ppo_kwargs(cfg))
+        kw, policy_class = _ppo_kwargs(cfg), "MlpPolicy"
+        # --- algorithm mappo: the actor on the local observation, the critic on the whole vector (agents.mappo)
+        if cfg.algorithm == "mappo":
+            from agents import mappo
+
+            policy_class, kw["policy_kwargs"] = mappo.policy_kwargs(cfg.env_config().layout.dim, kw["policy_kwargs"])
+        # --- end mappo
+        model = PPO(policy_class, vecnorm, tensorboard_log=out, **kw)
         wall0 = 0.0
         if cfg.init_from:
             check_init_from_layout(cfg)
