@@ -161,36 +161,52 @@ def write_csv(rows: list, path: str) -> str:
 
 
 def plot(rows: list, path: str, x: str = "timesteps", metrics=None, log_rms: bool = True, title: str | None = None):
-    """One PNG, one panel per metric: each recipe's mean line and shaded 95 % interval."""
+    """One PNG, one panel per metric: each recipe's mean line and shaded 95 % interval.
+
+    ``log_rms``: log axes: the steady RMS and minus the return (every reward is <= 0) on log scales, a band cut
+    at the bottom edge (half the smallest mean) where its lower bound is <= 0. Otherwise linear, the return
+    as it is."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     metrics = list(metrics or METRICS)
+    log = log_rms
     fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4.0), squeeze=False)
     labels = list(dict.fromkeys(r["recipe"] for r in rows))
     for ax, (m, ylabel) in zip(axes[0], metrics):
+        # log axes: the steady RMS, and the return negated (every reward is <= 0; it spans orders of magnitude)
+        sign = -1.0 if log and m.endswith("return_mean") else 1.0
+        means = sign * np.array([r[m] for r in rows], dtype=float)
+        means = means[np.isfinite(means)]
+        floor = 0.5 * np.min(means[means > 0]) if log and np.any(means > 0) else None
         for i, label in enumerate(labels):
             rr = [r for r in rows if r["recipe"] == label]
             xs = np.array([r[x] for r in rr], dtype=float)
-            mean = np.array([r[m] for r in rr], dtype=float)
-            lo = np.array([r[f"{m}_lo"] for r in rr], dtype=float)
-            hi = np.array([r[f"{m}_hi"] for r in rr], dtype=float)
+            mean = sign * np.array([r[m] for r in rr], dtype=float)
+            lo = sign * np.array([r[f"{m}_lo"] for r in rr], dtype=float)
+            hi = sign * np.array([r[f"{m}_hi"] for r in rr], dtype=float)
+            if sign < 0:
+                lo, hi = hi, lo
             n = max(r["runs"] for r in rr)
             color = f"C{i}"
             ax.plot(xs, mean, color=color, lw=1.8, label=f"{label} (n = {n})")
             ok = np.isfinite(lo) & np.isfinite(hi)
-            if m.endswith("rms_mean") and log_rms:
-                lo = np.maximum(lo, np.nanmin(mean[mean > 0]) * 0.1 if np.any(mean > 0) else 1e-6)
+            if floor is not None:
+                lo = np.maximum(lo, floor)  # a band down to the bottom edge: its lower bound is <= 0 there
             ax.fill_between(xs, lo, hi, where=ok, color=color, alpha=0.2, lw=0)
-        if m.endswith("rms_mean") and log_rms:
+        if floor is not None:
             ax.set_yscale("log")
+            ax.set_ylim(bottom=floor)
+            if sign < 0:
+                ylabel = "-" + ylabel
+
         ax.set_xlabel("SB3 timesteps (follower decisions)" if x == "timesteps" else "control periods per follower")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(title or "mean over training seeds, shaded: 95 % Student-t interval", fontsize=10)
+    fig.suptitle(title or "mean over training seeds; shaded: 95 % Student-t interval of the mean", fontsize=10)
     fig.tight_layout()
     d = os.path.dirname(path)
     if d:
@@ -232,7 +248,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--x", default="timesteps", choices=X_COLUMNS, help="the step axis (curve.csv column)")
     p.add_argument("--name", default="curves", help="file stem of the PNG and CSV")
-    p.add_argument("--linear-rms", action="store_true", help="linear (not log) axis for the steady RMS")
+    p.add_argument("--linear", action="store_true", help="linear axes (default: log RMS, symmetric-log return)")
     p.add_argument("--title", default=None)
     try:
         args = p.parse_args(argv)
@@ -242,7 +258,7 @@ def main(argv=None) -> int:
             if label in recipes:
                 raise ValueError(f"--recipe {label!r} given twice")
             recipes[label] = runs
-        png, csv_path = make_curves(recipes, args.out, args.x, args.name, not args.linear_rms, args.title)
+        png, csv_path = make_curves(recipes, args.out, args.x, args.name, not args.linear, args.title)
     except ValueError as exc:
         print(f"python -m agents.curves: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@
     python -m agents.train --scenario-file my_formation.toml --out runs/mine   # a scenario from a TOML file
     python -m agents.train --sensing scanner+acoustic --n-neighbours 3 --out runs/sensed   # under sensing
     python -m agents.train --obs-layout 1 --init-from runs/ppoFT1 ...   # the 15 floats of the shipped policies
+    python -m agents.train --algorithm mappo --out runs/mappo   # centralised critic on the global state (agents.mappo)
 
 The observation is the env's layout (``--obs-layout``, default 2: 19 + 6 ``--n-neighbours`` floats,
 :mod:`auvform_env.perceive`) under ``--sensing`` (default ideal, :mod:`auvform_env.sensing`); the exported
