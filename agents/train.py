@@ -691,6 +691,17 @@ def _ppo_kwargs(cfg: TrainConfig):
     )
 
 
+def _run_engine(cfg: TrainConfig, resume: bool) -> str:
+    """The engine a run uses: ``cfg.engine``, or with ``resume`` the engine recorded in the run's config.json."""
+    if resume:
+        try:
+            with open(os.path.join(cfg.out_dir, "config.json")) as fh:
+                return json.load(fh).get("engine", "sb3")
+        except (OSError, ValueError, AttributeError):
+            pass
+    return cfg.engine
+
+
 def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool = True) -> str:
     """Train (or, with ``resume``, continue) the run of ``cfg``; returns the run directory.
 
@@ -699,6 +710,10 @@ def train(cfg: TrainConfig, resume: bool = False, step_hook=None, export: bool =
     complete (trained-on) rollout are saved to ``checkpoint/``; ``resume=True`` continues from there
     with ``reset_num_timesteps=False`` so the final step count equals an uninterrupted run's.
     """
+    if _run_engine(cfg, resume) == "rllib":  # temporary dispatch until the engine registry lands
+        from agents.engines.rllib import train as _train_rllib
+
+        return _train_rllib(cfg, resume=resume, step_hook=step_hook, export=export)
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
@@ -896,13 +911,20 @@ def preflight(cfg: TrainConfig, resume: bool) -> TrainConfig:
     """Every check of a user's request that needs no training: raises UsageError (one line) on the first
     problem. Returns the config the run will use (with ``resume``, the run's own, as :func:`train` does)."""
     out = cfg.out_dir
+    engine = _run_engine(cfg, resume)
+    if engine == "rllib":
+        try:
+            from agents.engines.rllib import EXECUTION_FIELDS, check_config
+        except ImportError as exc:
+            raise UsageError(f"--engine rllib needs Ray RLlib, the 'rllib' extra (pip install -e \".[rl,rllib]\" in a "
+                             f"venv of its own, README: Training on Ray RLlib): {exc}") from None  # fmt: skip
     if resume:
         ckpt = os.path.join(out, CHECKPOINT_DIR)
         state = os.path.join(ckpt, "state.json")
         if not os.path.exists(state):
             raise UsageError(f"--resume: no checkpoint in {out} ({state} does not exist); start the run without "
                              f"--resume, or give the --out of an interrupted run")  # fmt: skip
-        for name in ("model.zip", "vecnormalize.pkl"):
+        for name in ("model.zip", "vecnormalize.pkl") if engine == "sb3" else ("algo",):
             if not os.path.exists(os.path.join(ckpt, name)):
                 raise UsageError(f"--resume: the checkpoint in {ckpt} is incomplete ({name} is missing)")
         try:
@@ -912,8 +934,16 @@ def preflight(cfg: TrainConfig, resume: bool) -> TrainConfig:
                 int(json.load(fh)["num_timesteps"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UsageError(f"--resume: cannot read the run's config.json / state.json in {out}: {exc}") from None
-        cfg = dataclasses.replace(saved, total_timesteps=cfg.total_timesteps, out_dir=out,
-                                  progress_bar=cfg.progress_bar, verbose=cfg.verbose)  # fmt: skip
+        if engine == "rllib":
+            cfg = dataclasses.replace(saved, **{k: getattr(cfg, k) for k in EXECUTION_FIELDS})
+        else:
+            cfg = dataclasses.replace(saved, total_timesteps=cfg.total_timesteps, out_dir=out,
+                                      progress_bar=cfg.progress_bar, verbose=cfg.verbose)  # fmt: skip
+    if engine == "rllib":
+        try:
+            check_config(cfg)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     if cfg.init_from and not resume:
         for name in ("model.zip", "vecnormalize.pkl"):
             if not os.path.exists(os.path.join(cfg.init_from, name)):
