@@ -2,11 +2,14 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+# Ray RLlib pins gymnasium, so the rllib engine (agents/engines/rllib.py) and its tests get a venv of their own.
+RLVENV := .venv-rllib
+RLBIN := $(RLVENV)/bin
 # A CPU wheel of torch lies on this machine's disk; elsewhere pip takes torch from PyPI.
 WHEELS := $(wildcard /opt/wheels)
 TORCH_PIN := $(if $(WHEELS),torch==2.13.0 --find-links $(WHEELS),torch)
 
-.PHONY: venv demo test bench lint clean policies
+.PHONY: venv venv-rllib demo test bench bench-train lint clean policies
 
 $(BIN)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,12 +20,25 @@ $(BIN)/.installed: pyproject.toml
 
 venv: $(BIN)/.installed
 
+$(RLBIN)/.installed: pyproject.toml
+	$(PY) -m venv $(RLVENV)
+	$(RLBIN)/pip install -q --upgrade pip
+	$(RLBIN)/pip install -q $(TORCH_PIN)
+	$(RLBIN)/pip install -q -e ".[rl,rllib,dev]"
+	touch $@
+
+venv-rllib: $(RLBIN)/.installed
+
 demo: venv
 	$(BIN)/auvform demo --out demo
 
-test: venv
+# Every test runs in one of the two venvs: the rllib-marked ones (tests/test_rllib.py) in .venv-rllib, on the
+# loopback (RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 keeps Ray's node address 127.0.0.1), the rest in .venv.
+test: venv venv-rllib
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n 2 tests
+	$(BIN)/python -m pytest -q -n 2 -m "not rllib" tests
+	RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 RAY_USAGE_STATS_ENABLED=0 OMP_NUM_THREADS=1 \
+	    $(RLBIN)/python -m pytest -q -m rllib tests/test_rllib.py
 
 bench: venv
 	$(BIN)/pip install -q -e ".[bench]"
@@ -30,11 +46,15 @@ bench: venv
 	$(BIN)/python benchmarks/bench_envs.py
 	$(BIN)/python benchmarks/bench_paths.py
 
+# Training throughput: RLlib PPO with 0, 1, 2 env runners against SB3 (README: Training on Ray RLlib).
+bench-train: venv-rllib
+	RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 RAY_USAGE_STATS_ENABLED=0 $(RLBIN)/python benchmarks/bench_train.py --sample-only
+
 lint: venv
 	$(BIN)/ruff check --fix . && $(BIN)/ruff format --check . || true
 
 clean:
-	rm -rf $(VENV) demo runs .pytest_cache
+	rm -rf $(VENV) $(RLVENV) demo runs .pytest_cache
 
 # Re-train the shipped policies (fixed seeds; about 10 minutes on 2 cores). See agents/policies/README.md.
 policies: venv

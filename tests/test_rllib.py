@@ -169,6 +169,27 @@ def test_resume_continues_from_the_checkpoint(tmp_path, monkeypatch):
     assert os.path.exists(os.path.join(out, "policy.npz"))
 
 
+def test_thin_env_and_the_pettingzoo_wrapper_give_the_same_episodes():
+    cfg = tr.TrainConfig(engine="rllib", duration=3.0, residual=True, residual_gate_m=0.3, termination_penalty=50.0)
+    train = {k: getattr(cfg, k) for k in ("action_repeat", "reward_scale", "termination_penalty",
+                                          "bootstrap_terminations", "residual", "residual_scale", "residual_gate_m")}
+    envs = [R.FormationRLlibEnv({"env_config": cfg.env_config(), "train": train, "inner": inner})
+            for inner in ("batch", "pettingzoo")]  # fmt: skip
+    rng = np.random.default_rng(0)
+    first = [e.reset(seed=5) for e in envs]
+    np.testing.assert_array_equal(np.stack(list(first[0][0].values())), np.stack(list(first[1][0].values())))
+    steps = 0
+    while True:
+        act = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in envs[0].possible_agents}
+        (o1, r1, t1, u1, i1), (o2, r2, t2, u2, i2) = (e.step(act) for e in envs)
+        assert r1 == r2 and t1 == t2 and u1 == u2 and i1 == i2
+        np.testing.assert_array_equal(np.stack(list(o1.values())), np.stack(list(o2.values())))
+        steps += 1
+        if u1["__all__"] or t1["__all__"]:
+            break
+    assert steps == 3.0 / (0.02 * cfg.action_repeat) and "env_return" in i1["follower_0"]
+
+
 # ----------------------------------------------------------------------------- a head started here
 
 

@@ -10,11 +10,16 @@
 Extra ``rllib`` (``ray[rllib]``), in a venv of its own: RLlib pins gymnasium (README: Training on Ray RLlib).
 
 What runs. RLlib's new API stack (RLModule / Learner / EnvRunner), torch: :class:`FormationRLlibEnv` (one scenario,
-the followers its agents: :class:`~auvform_env.parallel_env.AUVFormationParallelEnv` wrapped by RLlib's
-``ParallelPettingZooEnv``, plus what PPO sees in the SB3 path: action repeat, residual action, reward scale,
+the followers its agents, plus what PPO sees in the SB3 path: action repeat, residual action, reward scale,
 termination penalty and bootstrap) is vectorised ``num_scenarios`` times over the env runners; every agent maps to
 the one module :data:`MODULE_ID`; the learner is local (in the driver). ``num_env_runners`` 0 samples in the driver
-process, K > 0 in K Ray actors (one CPU each), on this machine or a cluster's.
+process, K > 0 in K Ray actors (one CPU each), on this machine or a cluster's. The scenario is stepped as a
+thin MultiAgentEnv over :class:`~auvform_env.batch.FormationBatch` (one scenario, the checked step that the
+ParallelEnv itself calls): sampling alone is 12 % faster than through RLlib's ``ParallelPettingZooEnv`` around
+:class:`~auvform_env.parallel_env.AUVFormationParallelEnv` (median of 3 interleaved rounds on 2 loaded cores,
+``benchmarks/bench_train.py --sample-only``: 3,533 against 3,155 follower decisions/s, the ranges apart), which
+builds per-agent info dicts every control period; ``env_config["inner"] = "pettingzoo"`` selects that wrapper,
+and both give the same episodes (tests/test_rllib.py).
 
 Ray. ``address`` None: ``ray.init`` of a local Ray for the run (``num_cpus = max(1, num_env_runners)``, no
 dashboard, a small object store), ``ray.shutdown`` at the end. ``address`` given (``HOST:PORT`` or ``auto``): joins
@@ -137,8 +142,9 @@ def _env_options(ec) -> dict:
 
 
 class FormationRLlibEnv(MultiAgentEnv):
-    """One training scenario as RLlib sees it: ``ParallelPettingZooEnv(AUVFormationParallelEnv)`` and what PPO
-    sees in the SB3 path (:func:`agents.train.build_env`):
+    """One training scenario as RLlib sees it: the followers of one :class:`~auvform_env.batch.FormationBatch`
+    scenario (or ``ParallelPettingZooEnv(AUVFormationParallelEnv)``, ``inner="pettingzoo"``) and what PPO sees in
+    the SB3 path (:func:`agents.train.build_env`):
 
     - ``action_repeat`` k: one RLlib step holds the action for k control periods (rewards summed; the episode's
       end stops the repeat); with ``residual`` the Lyapunov part is recomputed every period from the raw obs;
@@ -147,8 +153,7 @@ class FormationRLlibEnv(MultiAgentEnv):
     - the infos are empty except at the episode's end: ``env_return``, the follower's env return of the episode.
 
     ``config`` (RLlib's EnvContext): ``env_config`` (an :class:`~auvform_env.config.EnvConfig`) and ``train``
-    (the TrainConfig fields above); ``inner="batch"`` steps :class:`~auvform_env.batch.FormationBatch` directly
-    instead of the PettingZoo env (the benchmark's comparison).
+    (the TrainConfig fields above); ``inner``: ``"batch"`` (default) or ``"pettingzoo"`` (module docstring).
     """
 
     def __init__(self, config=None):
@@ -162,7 +167,7 @@ class FormationRLlibEnv(MultiAgentEnv):
             import torch
 
             torch.set_num_threads(int(threads))
-        self.inner_kind = c.get("inner", "pettingzoo")
+        self.inner_kind = c.get("inner", "batch")
         if self.inner_kind == "pettingzoo":
             from auvform_env.parallel_env import AUVFormationParallelEnv
 
@@ -524,8 +529,9 @@ class _StopFlag:
 
 
 class Trainer:
-    """What ``step_hook(trainer)`` sees before every iteration: ``cfg``, ``algo``, ``num_timesteps``, ``stop``
-    (set ``stop.requested = True`` to stop after checkpointing)."""
+    """What ``step_hook(trainer)`` sees before every iteration: ``cfg``, ``algo``, ``num_timesteps``,
+    ``last_result`` (the previous iteration's RLlib result dict) and ``stop`` (set ``stop.requested = True`` to stop
+    after checkpointing)."""
 
     def __init__(self, cfg, algo, num_timesteps: int, wall0: float):
         self.cfg = cfg
@@ -539,6 +545,7 @@ class Trainer:
         self.last_eval = -(10**18)
         self.train_ep_return = float("nan")
         self.last_rms = None
+        self.last_result = None
         self.curve_path = os.path.join(cfg.out_dir, "curve.csv")
 
     def wall(self) -> float:
@@ -656,7 +663,7 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                     if trainer.stop.requested:
                         trainer.interrupted = True
                         break
-                    result = algo.train()
+                    result = trainer.last_result = algo.train()
                     trainer.num_timesteps += _agent_steps(result)
                     ret = result.get("env_runners", {}).get("env_return_per_follower")
                     if ret is not None and math.isfinite(float(ret)):
