@@ -15,11 +15,11 @@ termination penalty and bootstrap) is vectorised ``num_scenarios`` times over th
 the one module :data:`MODULE_ID`; the learner is local (in the driver). ``num_env_runners`` 0 samples in the driver
 process, K > 0 in K Ray actors (one CPU each), on this machine or a cluster's. The scenario is stepped as a
 thin MultiAgentEnv over :class:`~auvform_env.batch.FormationBatch` (one scenario, the checked step that the
-ParallelEnv itself calls): sampling alone is 12 % faster than through RLlib's ``ParallelPettingZooEnv`` around
-:class:`~auvform_env.parallel_env.AUVFormationParallelEnv` (median of 3 interleaved rounds on 2 loaded cores,
-``benchmarks/bench_train.py --sample-only``: 3,533 against 3,155 follower decisions/s, the ranges apart), which
-builds per-agent info dicts every control period; ``env_config["inner"] = "pettingzoo"`` selects that wrapper,
-and both give the same episodes (tests/test_rllib.py).
+ParallelEnv itself calls): sampling alone is 12-15 % faster than through RLlib's ``ParallelPettingZooEnv`` around
+:class:`~auvform_env.parallel_env.AUVFormationParallelEnv`, which builds per-agent info dicts every control period
+(``benchmarks/bench_train.py --sample-only``, medians of 3 interleaved rounds on 2 loaded cores, two runs: 3,533
+against 3,155 and 4,301 against 3,742 follower decisions/s); ``env_config["inner"] = "pettingzoo"`` selects that
+wrapper, and both give the same episodes (tests/test_rllib.py).
 
 Ray. ``address`` None: ``ray.init`` of a local Ray for the run (``num_cpus = max(1, num_env_runners)``, no
 dashboard, a small object store), ``ray.shutdown`` at the end. ``address`` given (``HOST:PORT`` or ``auto``): joins
