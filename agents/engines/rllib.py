@@ -34,7 +34,8 @@ learning_rate          ``lr`` (constant; torch Adam with its default eps 1e-8, S
 n_steps                per scenario per iteration: ``train_batch_size_per_learner = n_steps x num_scenarios x
                        n_followers`` (follower decisions, ``count_steps_by="agent_steps"``), the SB3 rollout
 num_scenarios          sub-envs in all: ``num_envs_per_env_runner = ceil(num_scenarios / max(1, K))``
-batch_size             ``minibatch_size`` (follower decisions)
+batch_size             ``minibatch_size`` (follower decisions; at most the train batch: a larger one is one
+                       minibatch of the whole rollout, as in SB3, where RLlib would refuse it)
 n_epochs               ``num_epochs`` (``shuffle_batch_per_epoch=True``)
 gamma, gae_lambda      ``gamma``, ``lambda_``
 clip_range             ``clip_param``
@@ -368,7 +369,8 @@ def algo_config(cfg, ec):
             MODULE_ID: RLModuleSpec(module_class=SB3InitPPOModule, model_config=model_config)}))  # fmt: skip
         .learners(num_learners=0)
         .training(lr=cfg.learning_rate, gamma=cfg.gamma, lambda_=cfg.gae_lambda, clip_param=cfg.clip_range,
-                  num_epochs=cfg.n_epochs, minibatch_size=cfg.batch_size, shuffle_batch_per_epoch=True,
+                  num_epochs=cfg.n_epochs, minibatch_size=min(cfg.batch_size, lay["train_batch"]),
+                  shuffle_batch_per_epoch=True,
                   train_batch_size_per_learner=lay["train_batch"], vf_loss_coeff=cfg.vf_coef,
                   entropy_coeff=cfg.ent_coef, grad_clip=cfg.max_grad_norm, grad_clip_by="global_norm",
                   use_kl_loss=False, vf_clip_param=float("inf"))  # fmt: skip
