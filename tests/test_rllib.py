@@ -169,6 +169,32 @@ def test_resume_continues_from_the_checkpoint(tmp_path, monkeypatch):
     assert os.path.exists(os.path.join(out, "policy.npz"))
 
 
+EASY = {"offset_range": [0.3, 1.0], "leader_offset_range": [0.0, 0.3], "disturbance_prob": 0.0,
+        "mass_change_prob": 0.0, "time_varying_prob": 0.0, "current_max": 0.0}  # fmt: skip
+
+
+def test_short_ppo_holds_the_formation_like_sb3(tmp_path):
+    """test_agents.py's ~15 s SB3 run (one follower 0.3-1 m from its slot, 100 k decisions, seed 0) on RLlib, with
+    the same assertions: the mapped hyper-parameters learn as SB3's do. Measured: steady RMS mean 0.51 m, worst
+    1.20 m (SB3: 0.49 / 1.33 m), zero actions 6.8 m; about 70 s on 2 loaded cores."""
+    from agents.train import rollout_batch
+
+    cfg = tr.TrainConfig(engine="rllib", scenario="random", n_followers=1, random_options=EASY, duration=6.0,
+                         num_scenarios=16, total_timesteps=100_000, n_steps=40, batch_size=640, n_epochs=10,
+                         gamma=0.95, action_repeat=5, reward_scale=0.01, log_std_init=-1.0, learning_rate=1e-3,
+                         eval_every=0, eval_f1=False, checkpoint_every=0, seed=0, out_dir=str(tmp_path / "ppo"),
+                         eval_seeds=(3,))  # fmt: skip
+    run = tr.train(cfg)
+    ec = cfg.env_config()
+    pol = NumpyPolicy.load(os.path.join(run, "policy.npz"), config=ec)
+    _, e_pol = rollout_batch(pol.act, ec, 16, 123)
+    _, e_zero = rollout_batch(lambda o: np.zeros((len(o), 3)), ec, 16, 123)
+    print("steady RMS |e_xy|: trained mean", np.mean(e_pol), "max", np.max(e_pol), "zero", np.nanmean(e_zero))
+    assert np.all(np.isfinite(e_pol))  # no episode ended early
+    assert np.mean(e_pol) < 1.0 and np.max(e_pol) < 2.0, (np.mean(e_pol), np.max(e_pol))
+    assert np.mean(e_pol) < 0.25 * np.nanmean(e_zero)
+
+
 def test_thin_env_and_the_pettingzoo_wrapper_give_the_same_episodes():
     cfg = tr.TrainConfig(engine="rllib", duration=3.0, residual=True, residual_gate_m=0.3, termination_penalty=50.0)
     train = {k: getattr(cfg, k) for k in ("action_repeat", "reward_scale", "termination_penalty",

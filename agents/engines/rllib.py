@@ -650,6 +650,7 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                 trainer.last_eval = n0  # the previous session evaluated here
             status = StatusLine(cfg.total_timesteps, getattr(cfg, "status_every", 100_000), start=n0)
             tty = is_terminal()
+            shown = None
             old = {}
             for sig in (signal.SIGINT, signal.SIGTERM):
                 try:
@@ -675,11 +676,12 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                         trainer.checkpoint()
                     if cfg.eval_every and n - trainer.last_eval >= cfg.eval_every and n < cfg.total_timesteps:
                         trainer.evaluate()
-                    if tty:
+                    if tty:  # a line per iteration
                         print(status_text(n, cfg.total_timesteps, status.rate(n), trainer.last_rms, "train"),
                               flush=True)  # fmt: skip
-                    else:
-                        status.update(n, trainer.last_rms)
+                        shown = (n, trainer.last_rms)
+                    elif status.update(n, trainer.last_rms) is not None:  # a line every status_every steps
+                        shown = (n, trainer.last_rms)
                     if trainer.stop.requested:
                         trainer.interrupted = True
                         break
@@ -692,7 +694,8 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                       " (resume with --resume)", file=sys.stderr, flush=True)  # fmt: skip
                 return out
             trainer.evaluate()
-            status.finish(trainer.num_timesteps, trainer.last_rms)
+            if shown != (trainer.num_timesteps, trainer.last_rms):  # the final evaluation's, unless just shown
+                status.finish(trainer.num_timesteps, trainer.last_rms)
             trainer.checkpoint()
             n, wall = trainer.num_timesteps, trainer.wall()
             with open(os.path.join(out, "result.json"), "w") as fh:
