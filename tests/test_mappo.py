@@ -179,10 +179,10 @@ def test_unknown_algorithm_is_a_value_error_naming_it():
 
 
 def test_init_from_another_algorithm_refused(tmp_path):
-    from agents import train as tr
+    from agents.engines.common import check_init_from_layout
 
     src = tmp_path / "ppo_run"
     src.mkdir()
     (src / "config.json").write_text(json.dumps(TrainConfig().to_json()))
     with pytest.raises(ValueError, match="trained with --algorithm ppo, this run has --algorithm mappo"):
-        tr.check_init_from_layout(TrainConfig(algorithm="mappo", init_from=str(src)))
+        check_init_from_layout(TrainConfig(algorithm="mappo", init_from=str(src)))

@@ -25,7 +25,8 @@ import numpy as np
 
 CURVE_FIELDS = ("timesteps", "control_periods", "wall_s", "eval_return_mean", "eval_steady_rms_mean",
                 "f1_steady_rms_max", "f1_return_mean", "train_ep_return_mean")  # fmt: skip
-THIS_INVOCATION = ("total_timesteps", "out_dir", "progress_bar", "status_every", "verbose")
+THIS_INVOCATION = ("total_timesteps", "out_dir", "progress_bar", "status_every", "verbose", "num_env_runners",
+                   "address")
 """what a resumed run takes from the command that resumes it; everything else is the run's own config.json"""
 
 
@@ -139,8 +140,8 @@ def _layout_text(obs_layout: int, n_neighbours: int) -> str:
 
 
 def check_init_from_layout(cfg) -> None:
-    """ValueError unless ``cfg.init_from``'s run was trained on ``cfg``'s observation layout (the network's input
-    size and the VecNormalize statistics are the layout's). A run without config.json is not checked."""
+    """ValueError unless ``cfg.init_from``'s run was trained with ``cfg``'s algorithm and observation layout (the
+    networks' input sizes and the VecNormalize statistics are theirs). A run without config.json is not checked."""
     path = os.path.join(cfg.init_from, "config.json")
     if not os.path.exists(path):
         return
@@ -149,6 +150,9 @@ def check_init_from_layout(cfg) -> None:
             src = type(cfg).from_json(json.load(fh))
     except (OSError, ValueError, TypeError) as exc:
         raise ValueError(f"--init-from {cfg.init_from}: cannot read its config.json: {exc}") from None
+    if src.algorithm != cfg.algorithm:  # mappo's critic reads more than the observation: not ppo's networks
+        raise ValueError(f"--init-from {cfg.init_from} was trained with --algorithm {src.algorithm}, this run has "
+                         f"--algorithm {cfg.algorithm}; give the same algorithm")  # fmt: skip
     mine = (cfg.obs_layout, cfg.n_neighbours if cfg.obs_layout == 2 else 0)
     theirs = (src.obs_layout, src.n_neighbours if src.obs_layout == 2 else 0)
     if mine != theirs:
