@@ -153,19 +153,21 @@ def _first_layout(rho, bear, gap, terms, speed_max):
 
 
 @kernel
-def _place_followers(lead, slot_x, slot_y, tries, gap, out):
+def _place_followers(lead, slot_x, slot_y, u, lo, hi, gap, out):
     """Start poses out[j] = (x, y, phi): follower j's control point at its slot plus the offset of its
-    first candidate (distance, direction, heading) whose reference point keeps ``gap`` from the leader
-    and the followers placed before it (the last candidate if none does)."""
-    for j in range(tries.shape[0]):
-        for t in range(tries.shape[1]):
-            d, a, hd = tries[j, t, 0], tries[j, t, 1], tries[j, t, 2]
+    first candidate whose reference point keeps ``gap`` from the leader (x, y, phi = ``lead``) and the followers
+    placed before it (the last candidate if none does). Candidate t of follower j is drawn from the uniforms
+    u[j, t]: distance lo + (hi - lo) u0, direction pi (2 u1 - 1), heading the leader's + u2 - 0.5 (computed
+    here, not as numpy arrays first: a third of a reset otherwise)."""
+    for j in range(u.shape[0]):
+        for t in range(u.shape[1]):
+            d, a, hd = lo + (hi - lo) * u[j, t, 0], math.pi * (2.0 * u[j, t, 1] - 1.0), lead[2] + u[j, t, 2] - 0.5
             px = slot_x[j] + d * np.cos(a) - 0.5 * np.cos(hd)
             py = slot_y[j] + d * np.sin(a) - 0.5 * np.sin(hd)
             ok = np.hypot(px - lead[0], py - lead[1]) > gap
             for i in range(j):
                 ok = ok and np.hypot(px - out[i, 0], py - out[i, 1]) > gap
-            if ok or t == tries.shape[1] - 1:
+            if ok or t == u.shape[1] - 1:
                 out[j, 0], out[j, 1], out[j, 2] = px, py, hd
                 break
 
@@ -204,9 +206,8 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     ang = bear + (1.0 - kappa) * lead[2]
     lo, hi = spec.offset_range
     u = rng.random((n, PLACE_TRIES, 3))
-    tries = np.stack([lo + (hi - lo) * u[..., 0], math.pi * (2.0 * u[..., 1] - 1.0), lead[2] + u[..., 2] - 0.5], -1)
     poses = np.empty((n, 3))
-    _place_followers(np.array(lead[:2]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), tries,
+    _place_followers(np.array(lead[:3]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), u, lo, hi,
                      gap, poses)  # fmt: skip
     fol = [(float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0) for p in poses]
     dist = ()

@@ -183,12 +183,13 @@ def trusted(cls, **values):
     five-follower scenario cost more than drawing it (about 40 of 80 us). ``tests/test_scenarios.py`` checks
     that checked construction of the same values succeeds and gives an equal record.
     """
-    missing = [f for f in cls.__dataclass_fields__ if f not in values]
-    if missing:
-        raise ValueError(f"trusted({cls.__name__}): every field is needed, missing {missing}")
+    if values.keys() != cls.__dataclass_fields__.keys():
+        missing = [f for f in cls.__dataclass_fields__ if f not in values]
+        extra = [f for f in values if f not in cls.__dataclass_fields__]
+        raise ValueError(f"trusted({cls.__name__}): every field and no other is needed, missing {missing}, "
+                         f"unknown {extra}")  # fmt: skip
     obj = object.__new__(cls)
-    for k, v in values.items():
-        object.__setattr__(obj, k, v)
+    obj.__dict__.update(values)  # what the frozen __init__ does through object.__setattr__, field by field
     return obj
 
 

@@ -42,7 +42,16 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torch  # noqa: E402
 
-torch.set_num_threads(1)
+TORCH_THREADS = [1]
+"""the torch threads a VMAS side is asked to run on (set_torch_threads)"""
+
+
+def set_torch_threads(n: int) -> None:
+    TORCH_THREADS[0] = int(n)
+    torch.set_num_threads(int(n))
+
+
+set_torch_threads(1)
 
 import auvform_env  # noqa: E402
 from auvform_env.batch import FormationBatch  # noqa: E402
@@ -168,8 +177,13 @@ def vmas_batch(num_envs, n_agents):
         [torch.rand(num_envs, 2, generator=gen) * 2.0 - 1.0 for _ in range(n_agents)] for _ in range(16)
     ]  # in [-1, 1]: simple_spread's u_range
     k = [0]
+    threads = TORCH_THREADS[0]
 
     def step():
+        # torch's thread count is the process's OpenMP one, which numba's OpenMP pool (our side, in the same process)
+        # raises to its own when it starts: VMAS then ran on 2 threads where 1 was asked, 30 % slower here
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
         _, _, dones, _ = env.step(acts[k[0] % 16])
         k[0] += 1
         if dones.any():
@@ -236,10 +250,10 @@ def main(argv=None):
     bt = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
     rows.append((f"    ours {cores} threads, torch 1", "agent-steps/s", "random family, N=5", bt,
                  "VMAS simple_spread N=6"))  # fmt: skip
-    torch.set_num_threads(cores)
+    set_torch_threads(cores)
     b2 = compare([lambda: ours_batch(B, 5), lambda: vmas_batch(B, 6)], sec, rep)
     rows.append((f"    {cores} threads each", "agent-steps/s", "random family, N=5", b2, "VMAS simple_spread N=6"))
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     numba.set_num_threads(1)
     # context, not a target: twice the integration work per step (the previous default, h = 5 ms)
     b4 = compare([lambda: ours_batch(B, 5, substeps=4), lambda: vmas_batch(B, 6)], sec, rep)
@@ -247,7 +261,7 @@ def main(argv=None):
                  "VMAS simple_spread N=6"))  # fmt: skip
     # (c) on every core
     numba.set_num_threads(cores)
-    torch.set_num_threads(cores)
+    set_torch_threads(cores)
 
     w = (30, 14, 22, 10, 26, 10, 22)
     line = "  ".join(f"{{:<{x}}}" for x in w)
