@@ -16,10 +16,12 @@ class of the config in hand (``type(cfg).from_json``).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import os
+import signal
 
 import numpy as np
 
@@ -171,3 +173,36 @@ def policy_meta(cfg, num_timesteps: int, wall_s: float) -> dict:
             "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0,
             "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0}  # fmt: skip
 
+
+# ----------------------------------------------------------------------------- interruption
+
+
+class StopFlag:
+    """Set by the SIGINT/SIGTERM handler (and by tests): the engine stops at its next safe point, checkpoints and
+    returns; a second Ctrl-C stops at once, without the checkpoint."""
+
+    def __init__(self):
+        self.requested = False
+        self.signum = None
+
+    def __call__(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def signals_to(handler):
+    """SIGINT and SIGTERM call ``handler`` inside the block (the previous handlers are restored after it)."""
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            old[sig] = signal.signal(sig, handler)
+        except ValueError:  # not the main thread: signals stay where they are
+            pass
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)

@@ -85,7 +85,6 @@ import dataclasses
 import json
 import math
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -98,7 +97,7 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.rllib.utils.filter import MeanStdFilter as _RunningFilter
 
-from agents.engines.common import append_curve, curve_row, held_out_eval, resumed_config
+from agents.engines.common import StopFlag, append_curve, curve_row, held_out_eval, resumed_config, signals_to
 from agents.policy import residual_action
 
 MODULE_ID = "shared_policy"
@@ -486,18 +485,6 @@ def module_action(module, obs_normalized):
 # ----------------------------------------------------------------------------- training
 
 
-class _StopFlag:
-    def __init__(self):
-        self.requested = False
-        self.signum = None
-
-    def __call__(self, signum, frame):
-        if self.requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt  # a second Ctrl-C: stop now, without the checkpoint
-        self.requested = True
-        self.signum = signum
-
-
 class Trainer:
     """What ``step_hook(trainer)`` sees before every iteration: ``cfg``, ``algo``, ``num_timesteps``,
     ``last_result`` (the previous iteration's RLlib result dict) and ``stop`` (set ``stop.requested = True`` to stop
@@ -507,7 +494,7 @@ class Trainer:
         self.cfg = cfg
         self.algo = algo
         self.num_timesteps = int(num_timesteps)
-        self.stop = _StopFlag()
+        self.stop = StopFlag()
         self.interrupted = False
         self.wall0 = wall0
         self.t0 = time.perf_counter()
@@ -599,16 +586,12 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
             trainer = Trainer(cfg, algo, n0, wall0)
             if resume:
                 trainer.last_eval = n0  # the previous session evaluated here
-            status = StatusLine(cfg.total_timesteps, cfg.status_every, start=n0) if cfg.status_every else None
+            # its clock gives the rate of the per-iteration lines on a terminal too; status_every 0: no lines
+            status = StatusLine(cfg.total_timesteps, cfg.status_every or cfg.total_timesteps, start=n0)
+            lines = bool(cfg.status_every)
             tty = is_terminal()
             shown = None
-            old = {}
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                try:
-                    old[sig] = signal.signal(sig, trainer.stop)
-                except ValueError:  # not the main thread
-                    pass
-            try:
+            with signals_to(trainer.stop):
                 if not resume:
                     trainer.evaluate()  # the curve starts at step 0
                 while trainer.num_timesteps < cfg.total_timesteps:
@@ -631,21 +614,18 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                         print(status_text(n, cfg.total_timesteps, status.rate(n), trainer.last_rms, "train"),
                               flush=True)  # fmt: skip
                         shown = (n, trainer.last_rms)
-                    elif status is not None and status.update(n, trainer.last_rms) is not None:  # every status_every
+                    elif lines and status.update(n, trainer.last_rms) is not None:  # a line every status_every
                         shown = (n, trainer.last_rms)
                     if trainer.stop.requested:
                         trainer.interrupted = True
                         break
-            finally:
-                for sig, h in old.items():
-                    signal.signal(sig, h)
             if trainer.interrupted:
                 trainer.checkpoint()
                 print(f"interrupted at {trainer.num_timesteps} steps; checkpoint in {os.path.join(out, 'checkpoint')}"
                       " (resume with --resume)", file=sys.stderr, flush=True)  # fmt: skip
                 return out
             trainer.evaluate()
-            if status is not None and shown != (trainer.num_timesteps, trainer.last_rms):  # the final line
+            if lines and shown != (trainer.num_timesteps, trainer.last_rms):  # the final line, unless just shown
                 status.finish(trainer.num_timesteps, trainer.last_rms)
             trainer.checkpoint()
             n, wall = trainer.num_timesteps, trainer.wall()

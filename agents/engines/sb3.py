@@ -21,11 +21,9 @@ complete, trained-on rollout, so that a resumed run ends with the step count of 
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -39,12 +37,14 @@ from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNorma
 
 from agents import algorithms
 from agents.engines.common import (
+    StopFlag,
     append_curve,
     check_init_from_layout,
     curve_row,
     held_out_eval,
     policy_meta,
     resumed_config,
+    signals_to,
 )
 from agents.policy import NumpyPolicy, export_policy, residual_action
 from agents.progress import StatusLine, shows_bar
@@ -276,36 +276,6 @@ def _save_checkpoint(model, vecnorm, out_dir, num_timesteps, wall_s):
 # ----------------------------------------------------------------------------- the training loop
 
 
-class _StopFlag:
-    """Set by the SIGINT/SIGTERM handler (and by tests); the callback stops learning when it is set."""
-
-    def __init__(self):
-        self.requested = False
-        self.signum = None
-
-    def __call__(self, signum, frame):
-        if self.requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt  # a second Ctrl-C: stop now, without the checkpoint
-        self.requested = True
-        self.signum = signum
-
-
-@contextlib.contextmanager
-def _signals_to(handler):
-    """SIGINT and SIGTERM call ``handler`` inside the block (the previous handlers are restored after it)."""
-    old = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            old[sig] = signal.signal(sig, handler)
-        except ValueError:  # not the main thread: signals stay where they are
-            pass
-    try:
-        yield
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-
 class _Trainer:
     """The run's state between rollouts: checkpoints, held-out evaluations, what the user sees, the stop flag."""
 
@@ -313,7 +283,7 @@ class _Trainer:
         self.cfg = cfg
         self.model = model
         self.vecnorm = vecnorm
-        self.stop = _StopFlag()
+        self.stop = StopFlag()
         self.interrupted = False
         self.rollout_start_steps = model.num_timesteps
         self.last_ckpt = model.num_timesteps
@@ -414,7 +384,7 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
     trainer = _Trainer(cfg, model, vecnorm, wall0, step_hook)
     # a new run evaluates its initial policy (the curve starts at step 0); a resumed one was evaluated there
     trainer.last_eval = model.num_timesteps if resume else -(10**18)
-    with _signals_to(trainer.stop):
+    with signals_to(trainer.stop):
         remaining = cfg.total_timesteps - model.num_timesteps
         if remaining > 0:
             model.learn(total_timesteps=remaining, callback=_Callback(trainer), reset_num_timesteps=False,
