@@ -23,6 +23,7 @@ sensing (e.g. the CSVs of two runs joined), every table shows it: a controller's
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import os
@@ -236,12 +237,44 @@ def overview_table(rows) -> list:
     return out
 
 
-def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = True, figure_scenarios=None) -> str:
+def curves_section(run_dir: str, recipes: dict) -> list:
+    """Markdown lines of the learning curves of ``recipes`` (label -> training run directories, one per training
+    seed): ``run_dir/learning_curves.png`` and ``.csv`` by :func:`agents.curves.make_curves` (return and held-out
+    steady RMS against env steps, mean and Student-t 95 % interval over the seeds), then each recipe's last
+    evaluation. ResultsError when a run's ``curve.csv`` is missing or malformed."""
+    from .curves import make_curves
+
+    try:
+        png, csv_path = make_curves(recipes, run_dir, name="learning_curves")
+        final = {}
+        with open(csv_path) as fh:
+            for row in csv.DictReader(fh):
+                final[row["recipe"]] = row  # the rows of a recipe come in step order: the last one stays
+    except (ValueError, OSError) as exc:
+        raise ResultsError(f"learning curves: {exc}") from exc
+
+    def ci(row, m):
+        lo, hi = float(row[f"{m}_lo"]), float(row[f"{m}_hi"])
+        return f"{float(row[m]):.3g} [{lo:.3g}, {hi:.3g}]" if math.isfinite(lo) else f"{float(row[m]):.3g}"
+
+    lines = ["## Learning curves", "",
+             "Return and held-out steady RMS against env steps (follower decisions), mean and 95 % interval over "
+             "the training seeds of each recipe (each run's `curve.csv`).", "",
+             f"![learning curves]({os.path.relpath(png, run_dir)})", "",
+             "| recipe | runs | last step | held-out steady RMS (m) | return |", "|---|---|---|---|---|"]  # fmt: skip
+    for label, row in final.items():
+        lines.append(f"| {label} | {row['runs']} | {row['timesteps']} | {ci(row, 'eval_steady_rms_mean')} | "
+                     f"{ci(row, 'eval_return_mean')} |")  # fmt: skip
+    return lines + [""]
+
+
+def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = True, figure_scenarios=None,
+                 curves: dict | None = None) -> str:  # fmt: skip
     """Write ``run_dir/report.md`` from ``run_dir/episodes.csv``, ``eval_meta.json`` and ``episodes/*.npz``.
 
     Returns its path. ``figure_scenarios``: the scenarios to draw (default: every scenario of the
-    run). :class:`~agents.results.ResultsError` when the directory or its CSV is missing, empty or
-    malformed.
+    run). ``curves``: recipe label -> its training runs, for a learning-curve section (:func:`curves_section`).
+    :class:`~agents.results.ResultsError` when the directory or its CSV is missing, empty or malformed.
     """
     if not os.path.isdir(run_dir):
         what = "is a file, not a run directory" if os.path.exists(run_dir) else "no such directory"
@@ -305,6 +338,8 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
                 rel = os.path.relpath(f, run_dir)
                 lines.append(f"![{os.path.basename(f)}]({rel})")
             lines.append("")
+    if curves:
+        lines += curves_section(run_dir, curves)
     lines += ["## Versions and seeds", "", f"- seeds: {seeds}"]
     for k, v in (meta.get("versions") or {}).items():
         lines.append(f"- {k}: {v}")
@@ -321,14 +356,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", metavar="RUN_DIR", help="the --out directory of `auvform evaluate`")
     p.add_argument("--baseline", default="lyapunov-3in", help="controller the learned ones are compared with")
     p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--curves", action="append", default=[], metavar="LABEL=RUN,RUN,...",
+                   help="a training recipe and its runs over training seeds: a learning-curve section (repeatable)")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
     return p
 
 
 def _main(argv) -> int:
+    from .curves import parse_recipe
+
     args = build_parser().parse_args(argv)
+    curves = {}
+    for text in args.curves:
+        try:
+            label, runs = parse_recipe(text)
+        except ValueError as exc:
+            raise UserError(str(exc).replace("--recipe", "--curves")) from exc
+        if label in curves:
+            raise UserError(f"--curves {label!r} given twice")
+        curves[label] = runs
     try:
-        path = write_report(args.run_dir, baseline=args.baseline, figures=not args.no_figures)
+        path = write_report(args.run_dir, baseline=args.baseline, figures=not args.no_figures, curves=curves)
     except ResultsError as exc:
         raise UserError(str(exc)) from exc
     print(path)

@@ -111,3 +111,26 @@ def test_cli_writes_png_and_csv_and_reports_errors_in_one_line(tmp_path, capsys)
         assert curves.main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
+
+
+def test_report_has_a_learning_curve_section(tmp_path, capsys):
+    """auvform report --curves: the figure, its CSV and each recipe's last evaluation (mean [95 % interval])."""
+    import agents.evaluate as ev
+    from agents import report
+
+    out = str(tmp_path / "eval")
+    ev.evaluate(["lyapunov"], ["F1"], [0], duration=0.3, out_dir=out)
+    runs = [_write(tmp_path / f"r{k}", [0, 100, 200], [-5.0 - 2 * k, -3.0, -1.0 - 2 * k], [2.0, 1.0, 0.4 + 0.1 * k])
+            for k in range(3)]  # fmt: skip
+    assert report.main([out, "--no-figures", "--curves", "A=" + ",".join(runs), "--curves", "B=" + runs[0]]) == 0
+    text = open(f"{out}/report.md").read()
+    assert "## Learning curves" in text and "![learning curves](learning_curves.png)" in text
+    half = 4.302652729911275 * 0.1 / math.sqrt(3)  # last step RMS 0.4, 0.5, 0.6: mean 0.5, sd 0.1
+    assert f"| A | 3 | 200 | 0.5 [{0.5 - half:.3g}, {0.5 + half:.3g}] | -3 [" in text
+    assert "| B | 1 | 200 | 0.4 | -1 |" in text  # one run: no interval
+    assert (tmp_path / "eval" / "learning_curves.png").stat().st_size > 1000
+    capsys.readouterr()
+    assert report.main([out, "--curves", "A"]) == 2
+    assert "--curves 'A': expected LABEL=run_a,run_b" in capsys.readouterr().err
+    assert report.main([out, "--curves", f"A={tmp_path / 'nope'}"]) == 2
+    assert "no such file" in capsys.readouterr().err
