@@ -8,8 +8,9 @@ import pytest
 
 from agents.evaluate import evaluate
 
-# controller -> stated F1@realistic steady RMS (m), agents/policies/README.md and the top-level README
-STATED = {"ppo": 0.0936, "residual": 0.000449}
+# controller -> stated F1@realistic steady RMS (m), agents/policies/README.md and the top-level README; the
+# residual-safe policy, trained under the CBF filter, runs under it (docs/results/safety.md)
+STATED = {"ppo": 0.0936, "residual": 0.000449, "residual-safe+cbf": 0.000449}
 TOLERANCE = 0.10  # relative
 
 
