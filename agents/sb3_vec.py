@@ -63,6 +63,7 @@ class FormationVecEnv(VecEnv):
         B, N = self.batch.num_envs, self.n
         actions, self._actions = self._actions, None
         obs, rew, term, trunc, info = self.batch.step_checked(actions.reshape(B, N, 3))
+        self.last_position_error = info["position_error"].reshape(-1)  # (B*N,) true |e_xy| of this step, m
         ended = term | trunc
         infos = [{} for _ in range(self.num_envs)]
         if ended.any():

@@ -146,6 +146,11 @@ class TrainConfig:
     the env's rewards are all <= 0, so a zero-value terminal state would reward ending the episode"""
     termination_penalty: float = 100.0
     """penalty (env reward units) PPO sees on an early termination (training only; the env is unchanged)"""
+    abs_error_weight: float = 0.0
+    """sb3 only, training only: PPO sees ``reward - abs_error_weight * |e_xy|`` every control period (|e_xy| the
+    follower's true position error, m), a term whose gradient does not vanish at the slot as Eq. 24's e^2 does;
+    0 (default) leaves the training reward unchanged; the env's Eq. 24 reward is as is (monitor.csv then logs
+    the shaped reward; the held-out evaluation and curve.csv are unaffected)"""
     init_from: str | None = None
     """start from the final policy and VecNormalize statistics of this earlier run directory (fine-tuning);
     the hyper-parameters, optimiser and step count are this run's own"""
@@ -243,6 +248,11 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        w = self.abs_error_weight
+        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 1e6):
+            raise ValueError(f"abs_error_weight must be a finite number in [0, 1e6], got {w!r}")
+        if w > 0 and self.engine != "sb3":
+            raise ValueError(f"abs_error_weight is implemented by the sb3 engine only, got engine={self.engine!r}")
 
     @property
     def is_random(self) -> bool:

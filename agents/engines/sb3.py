@@ -3,7 +3,7 @@
 Every follower of every scenario is one SB3 environment (:class:`agents.sb3_vec.FormationVecEnv`, parameter
 sharing). The environment stack (:func:`build_env`)::
 
-    FormationVecEnv -> [ResidualVecEnv] -> [RepeatVecEnv] -> [the algorithm's wrapper] -> VecMonitor
+    FormationVecEnv -> [AbsErrorReward] -> [ResidualVecEnv] -> [RepeatVecEnv] -> [the algorithm's wrapper] -> VecMonitor
         -> TrainingReward -> VecNormalize
 
 Residual mode: the policy's action is a bounded correction of the three-input Lyapunov law,
@@ -81,6 +81,24 @@ class ResidualVecEnv(VecEnvWrapper):
         obs, rew, done, infos = self.venv.step_wait()
         self._obs = obs  # after auto-reset: the new episode's first observation, as SB3 sees it
         return obs, rew, done, infos
+
+
+class AbsErrorReward(VecEnvWrapper):
+    """Training-only shaping directly above FormationVecEnv: ``reward - weight * |e_xy|`` every control period
+    (:attr:`TrainConfig.abs_error_weight`; |e_xy| the true position error the env's step reported). Eq. 24's
+    -e^2 has a vanishing gradient at the slot; the |e| term does not."""
+
+    def __init__(self, venv, weight: float):
+        super().__init__(venv)
+        self.weight = float(weight)
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rew, done, infos = self.venv.step_wait()
+        err = self.venv.last_position_error
+        return obs, (rew - self.weight * err).astype(np.float32), done, infos
 
 
 class RepeatVecEnv(VecEnvWrapper):
@@ -177,6 +195,8 @@ def build_env(cfg, monitor_path: str | None = None, append_monitor: bool = False
     ec = cfg.env_config()
     venv = FormationVecEnv(ec, cfg.num_scenarios)
     venv.seed(cfg.seed)
+    if getattr(cfg, "abs_error_weight", 0.0) > 0:
+        venv = AbsErrorReward(venv, cfg.abs_error_weight)
     if cfg.residual:
         venv = ResidualVecEnv(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
     if cfg.action_repeat > 1:
