@@ -66,9 +66,10 @@ all followers (:class:`SharedMeanStdFilter`, clip 10 as VecNormalize), merged ov
 iteration; the export writes its mean and ``(std + 1e-8)^2`` as ``obs_mean`` / ``obs_var`` (with ``obs_eps`` 0),
 which is exactly the filter's ``(x - mean) / (std + 1e-8)``.
 
-Not honoured (a non-default value is a ValueError naming the field): ``algorithm="mappo"`` (this engine trains
-the shared-critic-free PPO), ``init_from`` / ``reset_log_std`` (fine-tuning loads an SB3 model), ``progress_bar``
-(RLlib has no live bar: a status line is printed instead).
+Not honoured (a ValueError naming the field): ``algorithm="mappo"`` (this engine trains the shared-critic-free
+PPO), ``init_from`` / ``reset_log_std`` (fine-tuning loads an SB3 model), ``progress_bar="bar"`` (RLlib has no
+live bar: status lines are printed instead, ``auto`` and ``lines`` are accepted), ``abs_error_weight`` > 0
+(refused by :class:`~agents.train.TrainConfig`: the shaping lives in the SB3 engine).
 
 Run directory: ``config.json``; ``checkpoint/`` (``algo/``: ``Algorithm.save_to_path``, weights, optimiser and
 filter statistics; ``state.json``: ``num_timesteps``, ``wall_s``), written every ``checkpoint_every`` steps, on
