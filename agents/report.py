@@ -237,6 +237,31 @@ def overview_table(rows) -> list:
     return out
 
 
+def scenario_section(rows, names, sc: str, controllers: list, baseline: str) -> list:
+    """Markdown lines of scenario ``sc``: each controller's metrics (:data:`METRICS`), then P(learned beats
+    ``baseline`` and the paper law) over paired seeds; ``names`` maps a row label to (controller, sensing tag)."""
+    lines = [f"## {sc}", ""]
+    head = "| controller | n ok | lost | coll | " + " | ".join(lab for _, lab, _ in METRICS) + " |"
+    lines += [head, "|" + "---|" * (4 + len(METRICS))]
+    for c in controllers:
+        rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
+        ok = [r for r in rs if not r["terminated_early"]]
+        cells = [_cell(summarize([r[k] for r in ok]), spec) for k, _, spec in METRICS]
+        lost = sum(r["formation_lost"] for r in rs)
+        coll = sum(r["collision"] for r in rs)
+        lines.append(f"| {c} | {len(ok)}/{len(rs)} | {lost} | {coll} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for c in controllers:
+        own, tag = names[c]
+        if own in LEARNED or own.startswith(LEARNED):
+            for base in (baseline, "lyapunov"):
+                base = base if c == own else f"{base} [{tag}]"
+                if base in controllers and base != c:
+                    p, n = prob_beats(rows, c, base, sc)
+                    lines.append(f"- P({c} steady RMS < {base}) = {_fmt(p, '.2f')} over {n} paired seeds")
+    return lines + [""]
+
+
 def curves_section(run_dir: str, recipes: dict) -> list:
     """Markdown lines of the learning curves of ``recipes`` (label -> training run directories, one per training
     seed): ``run_dir/learning_curves.png`` and ``.csv`` by :func:`agents.curves.make_curves` (return and held-out
@@ -304,26 +329,7 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
     ]  # fmt: skip
     lines += ["## Overview: mean steady RMS (m) [ended / run] (early ends)", "", *overview_table(rows), ""]
     for sc in scenarios:
-        lines += [f"## {sc}", ""]
-        head = "| controller | n ok | lost | coll | " + " | ".join(lab for _, lab, _ in METRICS) + " |"
-        lines += [head, "|" + "---|" * (4 + len(METRICS))]
-        for c in controllers:
-            rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
-            ok = [r for r in rs if not r["terminated_early"]]
-            cells = [_cell(summarize([r[k] for r in ok]), spec) for k, _, spec in METRICS]
-            lost = sum(r["formation_lost"] for r in rs)
-            coll = sum(r["collision"] for r in rs)
-            lines.append(f"| {c} | {len(ok)}/{len(rs)} | {lost} | {coll} | " + " | ".join(cells) + " |")
-        lines.append("")
-        for c in controllers:
-            own, tag = names[c]
-            if own in LEARNED or own.startswith(LEARNED):
-                for base in (baseline, "lyapunov"):
-                    base = base if c == own else f"{base} [{tag}]"
-                    if base in controllers and base != c:
-                        p, n = prob_beats(rows, c, base, sc)
-                        lines.append(f"- P({c} steady RMS < {base}) = {_fmt(p, '.2f')} over {n} paired seeds")
-        lines.append("")
+        lines += scenario_section(rows, names, sc, controllers, baseline)
     if figures:
         drawn = [sc for sc in scenarios if figure_scenarios is None or sc in figure_scenarios]
         files = _figures(run_dir, meta, raw, drawn, list(dict.fromkeys(r["controller"] for r in raw)))

@@ -527,6 +527,22 @@ class Trainer:
             path = write_policy(self.algo, self.cfg, os.path.join(tmp, "policy.npz"), self.num_timesteps, self.wall())
             return NumpyPolicy.load(path, config=self.cfg.env_config())
 
+    def iterate(self) -> int:
+        """One RLlib iteration (sample, update), its decisions counted; then the checkpoint and the held-out
+        evaluation when they are due. Returns the step count."""
+        cfg = self.cfg
+        result = self.last_result = self.algo.train()
+        self.num_timesteps += _agent_steps(result)
+        ret = result.get("env_runners", {}).get("env_return_per_follower")
+        if ret is not None and math.isfinite(float(ret)):
+            self.train_ep_return = float(ret)
+        n = self.num_timesteps
+        if cfg.checkpoint_every and n - self.last_ckpt >= cfg.checkpoint_every:
+            self.checkpoint()
+        if cfg.eval_every and n - self.last_eval >= cfg.eval_every and n < cfg.total_timesteps:
+            self.evaluate()
+        return n
+
     def evaluate(self) -> dict:
         """A curve.csv row: the exported policy on the held-out episodes, through ``auvform evaluate``'s code."""
         n = self.num_timesteps
@@ -601,16 +617,7 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
                     if trainer.stop.requested:
                         trainer.interrupted = True
                         break
-                    result = trainer.last_result = algo.train()
-                    trainer.num_timesteps += _agent_steps(result)
-                    ret = result.get("env_runners", {}).get("env_return_per_follower")
-                    if ret is not None and math.isfinite(float(ret)):
-                        trainer.train_ep_return = float(ret)
-                    n = trainer.num_timesteps
-                    if cfg.checkpoint_every and n - trainer.last_ckpt >= cfg.checkpoint_every:
-                        trainer.checkpoint()
-                    if cfg.eval_every and n - trainer.last_eval >= cfg.eval_every and n < cfg.total_timesteps:
-                        trainer.evaluate()
+                    n = trainer.iterate()
                     if tty:  # a line per iteration
                         print(status_text(n, cfg.total_timesteps, status.rate(n), trainer.last_rms, "train"),
                               flush=True)  # fmt: skip
