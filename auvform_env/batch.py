@@ -222,15 +222,15 @@ class FormationBatch:
         check_uniform(([shared] if shared is not None else []) + list(new.values()))
         # a path is compiled for the whole episode plus one period (the last step's RK4 stages)
         margin = 2.0 * self.config.control_dt
+        dt, cap = self.config.control_dt, self.step_limit
         for b, s in new.items():
             self.scenarios[b] = s
             self.y[b] = initial_state(s)
-            self.t[b] = 0.0
-            self.steps[b] = 0
-            self.max_steps[b] = int(round(s.duration / self.config.control_dt))
-            if self.step_limit is not None:
-                self.max_steps[b] = min(self.max_steps[b], int(self.step_limit))
+            n_steps = int(round(s.duration / dt))
+            self.max_steps[b] = n_steps if cap is None else min(n_steps, int(cap))
             self.packer.pack_env(b, s, s.duration + margin)
+        self.t[idx] = 0.0
+        self.steps[idx] = 0
         self.done[idx] = False
         if self._filter_on:
             self.filter_memory.t[idx] = -np.inf
@@ -271,6 +271,8 @@ class FormationBatch:
                             self.filter_correction, self.filter_infeasible)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
+        # a new aux every period: info hands out views of it (forces, U1), which a strided copy took 3 % of a step
+        self.aux = np.zeros((B, N + 1, N_AUX))
         (advance_parallel if threads > 1 else advance)(
             self.y, self.t, u_in, self.world, self.gains, self.plant, self.limits, self.mode, self.h,
             self.config.substeps, self.aux, self._ok, threads,
@@ -283,7 +285,7 @@ class FormationBatch:
                 self.max_steps, self.reward_rec, out, self.done)  # fmt: skip
         info = {
             "reward_position": out.r_pos, "reward_heading": out.r_phi, "reward_action": out.r_act, "U2": out.u2,
-            "U1_leader": self.aux[:, 0, 9].copy(), "forces": self.aux[:, 1:, 3:6].copy(),
+            "U1_leader": self.aux[:, 0, 9], "forces": self.aux[:, 1:, 3:6],
             "action_clipped": clipped, "numerical_error": out.numerical, "formation_lost": out.lost,
             "collision": out.collision, "position_error": self.pos_err.copy(),
             "min_separation": self.seen.nearest.copy(), "cost": out.cost,

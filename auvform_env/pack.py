@@ -107,7 +107,7 @@ def limits_rec(limits: str) -> LimitsRec:
 
 def slot_rows(s: Scenario) -> np.ndarray:
     """(N, 4): rho_d, phibar, kappa, omega_s of each slot."""
-    return np.array([[sl.rho_d, sl.phibar, sl.kappa, sl.omega_s] for sl in s.slots], dtype=float)
+    return np.array([(sl.rho_d, sl.phibar, sl.kappa, sl.omega_s) for sl in s.slots], dtype=float)
 
 
 def window_rows(s: Scenario, n_p: int, n_d: int):
@@ -124,7 +124,7 @@ def window_rows(s: Scenario, n_p: int, n_d: int):
 
 def initial_state(s: Scenario) -> np.ndarray:
     """(6 + 6 N,) leader then followers, (x, y, phi, u, v, r) each."""
-    return np.concatenate([np.asarray(s.leader0, float), *[np.asarray(f, float) for f in s.followers0]])
+    return np.array((s.leader0, *s.followers0), dtype=float).reshape(-1)
 
 
 _COMPILED: dict = {}  # (id(path), t_end) -> (path, CompiledPath); the path is held so its id stays unique
@@ -232,7 +232,8 @@ def check_uniform(scenarios, same=("limits", "gains", "vehicle")) -> None:
             raise ValueError(f"scenario {s.name!r} has {s.n_followers} followers, the batch has {s0.n_followers}: "
                              "every scenario of one batch must have the same number of followers")  # fmt: skip
         for f in same:
-            if getattr(s, f) != getattr(s0, f):
+            a, b = getattr(s, f), getattr(s0, f)
+            if a is not b and a != b:  # identity first: the random family shares one record of each
                 raise ValueError(f"scenario {s.name!r}: {f} must be the same for every env of a batch")
 
 

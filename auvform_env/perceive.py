@@ -166,13 +166,16 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
 
 
 @inlined
-def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader):
-    """Neighbour slot k of ob from earth-frame offsets (position, velocity) and the follower's cos/sin heading."""
+def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader, lo, hi):
+    """Neighbour slot k of ob from earth-frame offsets (position, velocity) and the follower's cos/sin heading;
+    the position and velocity entries clipped to [lo, hi] as stored (the flags are within their bounds)."""
     q = NB0 + NBW * k
     ob[q] = c * dx + s * dy
     ob[q + 1] = -s * dx + c * dy
     ob[q + 2] = c * dvx + s * dvy
     ob[q + 3] = -s * dvx + c * dvy
+    for f in range(q, q + 4):
+        ob[f] = min(max(ob[f], lo[f]), hi[f])
     ob[q + 4] = 1.0 if is_leader else 0.0
     ob[q + 5] = 1.0
 
@@ -282,49 +285,42 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                     ob[18] = 0.0
                 ob[11], ob[12], ob[13], ob[14] = slots[b, j, 0], sd, cd, dphi_d
             # ------------------------------------------------ the neighbour block
-            for k in range(K):
-                q = NB0 + NBW * k
-                ps.nb_id[b, j, k] = -1
-                for f in range(NBW):
-                    ob[q + f] = 0.0
+            nb = 0  # slots filled
             if exact_nb:
-                # exact: the K nearest of the leader (not under "acoustic") and the other followers, by squared
-                # distance (the same order as the distance, without a square root per pair); vehicle m = 0 is the
-                # leader, m = 1 + k follower k
+                # exact: the K nearest of the leader (not under "acoustic") and the other followers within range
+                # and field of view, by squared distance (the same order as the distance, without a square
+                # root per pair); vehicle m = 0 is the leader, m = 1 + k follower k. Candidates out of reach get
+                # d2 = inf, then K passes of a branch-free minimum pick them nearest first; a strict < keeps the
+                # first of equal distances (ties by index, the leader first).
                 veh = ps.veh[b]
                 d2 = ps.d2[b]
                 m0 = 0 if mode == 0 else 1
-                for m in range(m0, n + 1):  # no branch: a loop the compiler vectorises
-                    dx, dy = veh[0, m] - xj, veh[1, m] - yj
-                    d2[m] = dx * dx + dy * dy
-                d2[j + 1] = np.inf  # not itself
                 r2 = max_range * max_range
-                best = ps.best[b, j]
-                nb = 0
-                worst = np.inf  # the K-th nearest so far, once there are K (a local: no store-to-load chain)
-                for m in range(m0, n + 1):
-                    d = d2[m]
-                    if d > r2 or d >= worst:  # beyond range, or no nearer than the K-th (which keeps it on a tie)
-                        continue
-                    if half_fov < math.pi:
-                        dx, dy = veh[0, m] - xj, veh[1, m] - yj
-                        if np.abs(np.arctan2(-sj * dx + cj * dy, cj * dx + sj * dy)) > half_fov:
-                            continue
-                    # insert (d, m) into the sorted list of the nb nearest so far (stable: ties keep index order)
-                    pos = nb
-                    while pos > 0 and best[pos - 1, 0] > d:
-                        if pos < K:
-                            best[pos, 0], best[pos, 1] = best[pos - 1, 0], best[pos - 1, 1]
-                        pos -= 1
-                    best[pos, 0], best[pos, 1] = d, m
-                    nb = min(nb + 1, K)
-                    if nb == K:
-                        worst = best[K - 1, 0]
-                for k in range(nb):
-                    m = int(best[k, 1])
+                for m in range(n + 1):  # no branch: a loop the compiler vectorises
+                    dx, dy = veh[0, m] - xj, veh[1, m] - yj
+                    d = dx * dx + dy * dy
+                    d2[m] = d if d <= r2 else np.inf
+                d2[j + 1] = np.inf  # not itself
+                if m0 == 1:
+                    d2[0] = np.inf
+                if half_fov < math.pi:
+                    for m in range(m0, n + 1):
+                        if d2[m] < np.inf:
+                            dx, dy = veh[0, m] - xj, veh[1, m] - yj
+                            if np.abs(np.arctan2(-sj * dx + cj * dy, cj * dx + sj * dy)) > half_fov:
+                                d2[m] = np.inf
+                for k in range(K):
+                    bd, m = np.inf, -1
+                    for mm in range(n + 1):
+                        if d2[mm] < bd:
+                            bd, m = d2[mm], mm
+                    if m < 0:
+                        break
+                    d2[m] = np.inf
                     _write_neighbour(ob, k, veh[0, m] - xj, veh[1, m] - yj, veh[2, m] - vxj, veh[3, m] - vyj, cj, sj,
-                                     m == 0)  # fmt: skip
+                                     m == 0, lo, hi)  # fmt: skip
                     ps.nb_id[b, j, k] = m
+                    nb = k + 1
             elif K > 0:
                 if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
                     for m in range(L):
@@ -374,7 +370,8 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                         ps.best[b, j, k, 1] = pick
                         count += 1
                     ps.best[b, j, K, 0] = count
-                for k in range(int(ps.best[b, j, K, 0])):  # the held entries, in the follower's current frame
+                nb = int(ps.best[b, j, K, 0])
+                for k in range(nb):  # the held entries, in the follower's current frame
                     pick = int(ps.best[b, j, k, 1])
                     ps.nb_id[b, j, k] = ps.sc_id[b, j, pick]
                     vx = ps.sc_v[b, j, pick, 0]
@@ -382,10 +379,15 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                     known = ps.sc_vok[b, j, pick]
                     _write_neighbour(ob, k, ps.sc_p[b, j, pick, 0] - xj, ps.sc_p[b, j, pick, 1] - yj,
                                      vx - vxj if known else 0.0, vy - vyj if known else 0.0, cj, sj,
-                                     ps.sc_id[b, j, pick] == 0)  # fmt: skip
+                                     ps.sc_id[b, j, pick] == 0, lo, hi)  # fmt: skip
+            for k in range(nb, K):  # the empty slots: all zeros (within every bound)
+                ps.nb_id[b, j, k] = -1
+                for q in range(NB0 + NBW * k, NB0 + NBW * (k + 1)):
+                    ob[q] = 0.0
             # under ideal sensing the formation block is layout 1's, clipped to the same bounds already
-            for q in range(NB0 if mode == 0 else 0, ob.shape[0]):
-                ob[q] = min(max(ob[q], lo[q]), hi[q])
+            if mode != 0:
+                for q in range(NB0):
+                    ob[q] = min(max(ob[q], lo[q]), hi[q])
 
 
 MODE_CODES = {"ideal": 0, "scanner": 1, "acoustic": 2, "scanner+acoustic": 3}

@@ -199,7 +199,9 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     else:
         rho, bear = _ring_slots(rng, n, max(spec.rho_range[0], gap), gap)
     kappa = 1.0 if rng.random() < spec.time_varying_prob else 0.0
-    slots = tuple(trusted(Slot, rho_d=float(r), phibar=float(b), kappa=kappa, omega_s=0.0) for r, b in zip(rho, bear))
+    slots = tuple(
+        trusted(Slot, rho_d=r, phibar=b, kappa=kappa, omega_s=0.0) for r, b in zip(rho.tolist(), bear.tolist())
+    )
     x0, y0, p0 = start
     d, a = rng.uniform(*spec.leader_offset_range), rng.uniform(-math.pi, math.pi)
     lead = (x0 + d * math.cos(a), y0 + d * math.sin(a), p0 + rng.uniform(-0.3, 0.3), 0.0, 0.0, 0.0)
@@ -209,7 +211,7 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     poses = np.empty((n, 3))
     _place_followers(np.array(lead[:3]), lead[0] + rho * np.cos(ang), lead[1] + rho * np.sin(ang), u, lo, hi,
                      gap, poses)  # fmt: skip
-    fol = [(float(p[0]), float(p[1]), float(p[2]), 0.0, 0.0, 0.0) for p in poses]
+    fol = tuple((px, py, ph, 0.0, 0.0, 0.0) for px, py, ph in poses.tolist())
     dist = ()
     if rng.random() < spec.disturbance_prob:
         t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
@@ -225,7 +227,7 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     # every value is drawn within the validated spec's ranges: the record's checks are skipped (scenarios.trusted)
     return trusted(
         Scenario, name="random", description="random formation", path=path, slots=slots, leader0=lead,
-        followers0=tuple(fol), duration=float(spec.duration), disturbances=dist, param_changes=pch,
+        followers0=fol, duration=float(spec.duration), disturbances=dist, param_changes=pch,
         current=(cur * math.cos(cur_a), cur * math.sin(cur_a)), limits=limits, vehicle=_VEHICLE, gains=_GAINS,
         figure="",
     )  # fmt: skip

@@ -20,11 +20,13 @@ Prints:
 Each comparison is ``--rounds`` rounds after warm-up; in a round each side runs a fixed number of steps (calibrated
 once to about ``--seconds``), the sides in turn, so a varying machine load hits every side of a round alike.
 numba uses ``NUMBA_NUM_THREADS`` threads (batches of >= 64 envs run on all of them); run it with 1 and 2.
-On a machine whose cores are busy, numba's OpenMP threads spin after every parallel region (libgomp's
-default): each region then waits for a time slice (~7 ms per region here under load average 3 on 2 cores, 4
-regions per sensed step against 2 for layout 1), and the spinning threads also starve the VMAS side, which runs
-in the same process. ``OMP_WAIT_POLICY=passive`` (set before numba starts its threads) removes both effects;
-the header prints the policy in effect.
+The OpenMP wait policy matters as much as any kernel. libgomp's default (``OMP_WAIT_POLICY`` unset) lets numba's
+threads spin a while after each parallel region, so the next region starts at once: measure the figures of the
+issue that way, on a quiet machine, as a user runs the env. ``OMP_WAIT_POLICY=passive`` puts them to sleep
+instead; every region then pays a wake-up (about 0.1 ms here, 2 regions per step: a sensed step 2.23 -> 2.58 ms,
+the scanner+acoustic kernel 0.35 -> 0.48 ms), so passive understates our side. It is the setting for a loaded
+machine only: there the spinning threads wait for time slices (~7 ms per region under load average 3 on 2
+cores) and starve the VMAS side, which runs in the same process. The header prints the policy in effect.
 
 Usage: ``NUMBA_NUM_THREADS=2 python benchmarks/bench_perception.py [--seconds 0.5] [--rounds 7] [--envs 1024]``
 (needs the ``bench`` extra for VMAS: ``pip install vmas``).
@@ -48,7 +50,7 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from bench_envs import compare, fmt, ours_batch, vmas_batch  # noqa: E402
+from bench_envs import Comparison, compare, fmt, ours_batch, vmas_batch  # noqa: E402
 
 import auvform_env.batch as batch_mod  # noqa: E402
 import auvform_env.sensing as sensing_mod  # noqa: E402
@@ -72,22 +74,29 @@ def ratio_text(cmp, i, j):
 def table_a(B, N, sec, rep):
     builders = [lambda o=o: ours_batch(B, N, **o) for _, o in SIDES] + [lambda: vmas_batch(B, VMAS_AGENTS)]
     cmp = compare(builders, sec, rep)
-    w = (34, 13, 15, 24, 22)
+    v = len(SIDES)
+    # per round, env-steps: each side's agent-steps over its agents per env (ours N followers, VMAS its agents)
+    env_cmp = Comparison(cmp.rates / np.array([N] * len(SIDES) + [VMAS_AGENTS], dtype=float))
+    w = (34, 13, 15, 22, 24, 22)
     line = "  ".join(f"{{:<{x}}}" for x in w)
-    print(f"(a) B = {B}, N = {N} followers (VMAS: {VMAS_AGENTS} agents); median rates, per-round ratios median "
-          "[min-max]")
-    print(line.format("side", "env-steps/s", "agent-steps/s", "vs layout 1 ideal", "vs VMAS"))
+    print(f"(a) B = {B}, N = {N} followers + the leader (VMAS: {VMAS_AGENTS} agents), median rates, per-round "
+          "ratios median [min-max]")
+    print(line.format("side", "env-steps/s", "agent-steps/s", "vs layout 1 ideal", "vs VMAS, agent-steps",
+                      "vs VMAS, env-steps"))  # fmt: skip
     print(line.format(*("-" * x for x in w)))
     for i, (name, _) in enumerate(SIDES):
-        print(line.format(name, fmt(cmp[i] / N), fmt(cmp[i]), ratio_text(cmp, i, 0), ratio_text(cmp, i, len(SIDES))))
-    v = len(SIDES)
-    print(line.format(f"VMAS simple_spread N={VMAS_AGENTS}", fmt(cmp[v] / VMAS_AGENTS), fmt(cmp[v]), "", ""))
+        print(line.format(name, fmt(env_cmp[i]), fmt(cmp[i]), ratio_text(cmp, i, 0), ratio_text(cmp, i, v),
+                          ratio_text(env_cmp, i, v)))  # fmt: skip
+    print(line.format(f"VMAS simple_spread N={VMAS_AGENTS}", fmt(env_cmp[v]), fmt(cmp[v]), "", "", ""))
     sensed_ideal = cmp.ratio(SENSED, 0)[0]
     sensed_l2 = cmp.ratio(SENSED, 1)[0]
-    vs_vmas = [cmp.ratio(i, v)[0] for i in range(len(SIDES))]
-    print(f"targets: sensed / layout 1 ideal {sensed_ideal:.2f} {'>=' if sensed_ideal >= 0.7 else '<'} 0.70 "
-          f"(sensed / layout 2 ideal {sensed_l2:.2f}); ours / VMAS "
-          + ", ".join(f"{r:.1f}x" for r in vs_vmas) + f" {'>=' if min(vs_vmas) >= 3 else '<'} 3x")  # fmt: skip
+    agent = cmp.ratio(SENSED, v)[0]
+    env = env_cmp.ratio(SENSED, v)[0]
+    ok = lambda r, x: ">=" if r >= x else "<"  # noqa: E731
+    print(f"targets (sensed side): sensed / layout 1 ideal {sensed_ideal:.2f} {ok(sensed_ideal, 0.7)} 0.70 (sensed / "
+          f"layout 2 ideal {sensed_l2:.2f}); sensed / VMAS {agent:.2f}x {ok(agent, 3)} 3x in agent-steps/s "
+          f"({N} followers against {VMAS_AGENTS} agents), {env:.2f}x {ok(env, 3)} 3x in env-steps/s ({N + 1} vehicles "
+          f"against {VMAS_AGENTS})")  # fmt: skip
 
 
 def table_b(B, Ns, sec, rep):
