@@ -22,8 +22,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import get_num_threads, jitable, kernel, parallel_kernel, prange, renamed
 from .formation import u2
+from .observe import PARALLEL_MIN_ENVS
 
 
 class RewardRec(NamedTuple):
@@ -60,11 +61,12 @@ def outcome_buffers(num_envs: int, n: int) -> Outcome:
     return Outcome(*f, *(np.empty(num_envs, dtype=bool) for _ in range(5)), np.empty((num_envs, n)))
 
 
-@kernel
-def outcome(errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps, w, out, done):
-    """Reward terms, U2, cost and episode ends of one step (module docstring); done[b] |= terminated | truncated."""
+@jitable
+def _outcome_envs(i0, i1, errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps, w, out, done):
+    """:func:`outcome` of envs i0..i1-1 (a compiled function of its own: the chunk body of the parallel kernel,
+    whose parfor pass would drop writes through the ``out`` record in a ``prange`` body, numba #5872)."""
     band = w.near_miss_radius - w.safety_radius
-    for b in range(errors.shape[0]):
+    for b in range(i0, i1):
         num = not (ok[b] and finite[b])
         far = False
         for j in range(errors.shape[1]):
@@ -94,3 +96,22 @@ def outcome(errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps
         out.terminated[b] = num or out.lost[b] or (out.collision[b] and w.terminate_on_collision)
         out.truncated[b] = steps[b] >= max_steps[b] and not out.terminated[b]
         done[b] = done[b] or out.terminated[b] or out.truncated[b]
+
+
+def _outcome(errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps, w, out, done, n_chunks):
+    B = errors.shape[0]
+    for c in prange(n_chunks):
+        _outcome_envs(c * B // n_chunks, (c + 1) * B // n_chunks, errors, act, pos_err, min_sep, nearest, ok, finite,
+                      steps, max_steps, w, out, done)  # fmt: skip
+
+
+_outcome_serial = kernel(_outcome)
+_outcome_parallel = parallel_kernel(renamed(_outcome, "_outcome_parallel"))
+
+
+def outcome(errors, act, pos_err, min_sep, nearest, ok, finite, steps, max_steps, w, out, done) -> None:
+    """Reward terms, U2, cost and episode ends of one step (module docstring); done[b] |= terminated | truncated.
+    Large batches on every numba thread (the same result)."""
+    threads = get_num_threads() if errors.shape[0] >= PARALLEL_MIN_ENVS else 1
+    (_outcome_parallel if threads > 1 else _outcome_serial)(errors, act, pos_err, min_sep, nearest, ok, finite, steps,
+                                                             max_steps, w, out, done, threads)  # fmt: skip

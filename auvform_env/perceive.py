@@ -147,11 +147,12 @@ class Perception(NamedTuple):
     sc_t: np.ndarray  # (B, N) time of the last scan (s)
     pv_id: np.ndarray  # (B, N, L) the scan before: ids
     pv_p: np.ndarray  # (B, N, L, 2) and positions
-    best: np.ndarray  # (B, N, K + 1, 2) exact neighbours: scratch (squared distance, vehicle) of the K nearest so
-    #                   far; scanner: [k, 1] the k-th nearest entry of the last scan, [K, 0] how many (held)
+    best: np.ndarray  # (B, N, K + 1, 2) scanner: [k, 1] the k-th nearest entry of the last scan, [K, 0] how many
+    #                   (held between scans)
     nb_id: np.ndarray  # (B, N, K) int64 vehicle in each neighbour slot: 0 the leader, 1 + m follower m, -1 none
     veh: np.ndarray  # (B, 4, N + 1) scratch: earth-frame x, y, vx, vy of every vehicle (leader first)
-    d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand
+    d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand (inf once
+    #                 out of reach or picked)
 
 
 def perception_buffers(B: int, N: int, K: int) -> Perception:
