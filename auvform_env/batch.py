@@ -241,7 +241,7 @@ class FormationBatch:
             self.limits = limits_rec(s0.limits)
             c = self.config
             self.reward_rec = RewardRec(c.c_phi, c.c_u, self.gains.w_phi, c.lost_bound, c.safety_radius,
-                                        tuple(OBS_LOW[:3]), tuple(OBS_HIGH[:3]), c.on_collision == "terminate",
+                                        OBS_LOW[:3].copy(), OBS_HIGH[:3].copy(), c.on_collision == "terminate",
                                         c.near_miss_radius, c.near_miss_cost)  # fmt: skip
             if self._filter_on:
                 self.safety = safety_rec(c.cbf, c.safety_radius, self.gains, self._scale, self.limits)

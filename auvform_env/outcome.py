@@ -33,8 +33,8 @@ class RewardRec(NamedTuple):
     w_phi: float  # weight of e_phi^2 in U2 (Eq. 30): a gamma3 / (2 gamma2)
     lost_bound: float  # m
     safety_radius: float  # m
-    e_lo: tuple  # np.float32 clip bounds of (e_x, e_y, e_phi), as in the observation
-    e_hi: tuple
+    e_lo: np.ndarray  # (3,) float32 clip bounds of (e_x, e_y, e_phi), as in the observation (arrays, not tuples:
+    e_hi: np.ndarray  # numba's parallel build takes no tuple inside a record)
     terminate_on_collision: bool = True
     near_miss_radius: float = 1.0  # m
     near_miss_cost: float = 0.1

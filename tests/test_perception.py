@@ -652,6 +652,42 @@ def test_parallel_perception_kernel_equals_serial(mode, monkeypatch):
     assert resets > 0  # the reset path was compared too
 
 
+def test_parallel_outcome_equals_serial(monkeypatch):
+    """The parallel build of the reward / cost / ends kernel (large batches) returns what the serial one does, step
+    by step and through resets, with collisions and near misses (random actions) in the run."""
+    import pickle
+
+    from auvform_env import outcome as O
+
+    serial = make_batch("random", 6, random={"n_followers": 4})
+    serial.reset(seed=3)
+    twins = {c: pickle.loads(pickle.dumps(serial)) for c in (2, 5)}
+    monkeypatch.setattr(O, "PARALLEL_MIN_ENVS", 1)
+    rng = np.random.default_rng(5)
+    ends = costly = 0
+    for k in range(400):
+        a = rng.uniform(-1, 1, (serial.num_envs, serial.n, 3))
+        with monkeypatch.context() as m:
+            m.setattr(O, "PARALLEL_MIN_ENVS", 10**9)  # the serial build
+            want = serial.step(a.copy())
+        ended = want[2] | want[3]
+        ends += int(ended.sum())
+        costly += int((want[4]["cost"] > 0).sum())
+        for chunks, twin in twins.items():
+            monkeypatch.setattr(O, "get_num_threads", lambda c=chunks: c)
+            got = twin.step(a.copy())
+            for x, y in zip(got[1:4], want[1:4]):
+                assert np.array_equal(x, y), (chunks, k)
+            for key in ("reward_position", "reward_heading", "reward_action", "U2", "cost", "numerical_error",
+                        "formation_lost", "collision"):  # fmt: skip
+                assert np.array_equal(got[4][key], want[4][key]), (key, chunks, k)
+            if ended.any():
+                twin.reset_envs(ended)
+        if ended.any():
+            serial.reset_envs(ended)
+    assert ends > 0 and costly > 0  # ends and costs were compared, not only zeros
+
+
 @pytest.mark.parametrize("mode", ["scanner", "scanner+acoustic"])
 def test_noise_block_size_changes_nothing(mode):
     """The batch sizes the sensors' pre-drawn noise blocks by B N^2 (batch.noise_block: 64 scans when small, down to
