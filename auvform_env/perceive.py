@@ -43,12 +43,13 @@ earth-frame estimates are re-expressed in its current frame at every step. Nothi
 leader: that is the controller's estimator (:mod:`baselines.brains`), so analytic and learned followers get
 the same information. Rewards, ends and scores use the true state (:mod:`auvform_env.outcome`).
 
-Cost: exact neighbours (ideal, acoustic) take N + 1 squared distances and one selection pass per follower,
-O(N^2 + N K) per env and step: at B = 1024 on one thread (``benchmarks/bench_perception.py``) ~0.7 ms per step
-at N = 5 (layout 1's kernel 0.3 ms) and ~22 ms at N = 64, about the world integration's cost there. With the
-scanner the entries of a scan are ordered once per scan (O(N K^2) per env) and re-expressed every step (O(N K));
-the whole kernel takes ~0.4 ms at N = 5 and ~5.5 ms at N = 64; the O(N^2) scan itself runs at the scan rate in
-:mod:`auvform_env.sensing`.
+Cost: exact neighbours (ideal, acoustic) take N + 1 squared distances and K minimum passes over them per follower,
+O(N^2 K) per env and step, branch-free (an insertion sort mispredicted its branches: the layout-2 kernel took 1.6x
+as long at N = 5, 1.8x at N = 16). At B = 1024 on one thread (``benchmarks/bench_perception.py``) the ideal
+layout-2 kernel takes ~0.5 ms per step at N = 5 (layout 1's 0.3 ms) and ~6 ms at N = 16. With the scanner the
+entries of a scan are ordered once per scan (O(N K^2) per env) and re-expressed every step (O(N K)); the whole
+kernel takes ~0.5 ms at N = 5; the O(N^2) scan itself runs at the scan rate in :mod:`auvform_env.sensing`. On both
+threads a sensed step at N = 64 takes ~55 ms, a quarter of it here.
 """
 
 from __future__ import annotations
