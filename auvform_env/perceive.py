@@ -14,9 +14,10 @@ index      name               unit    range            meaning
                                                        0, 1)
 18         leader_vel_valid   -       {0, 1}           1 once it has leader velocities (else 8-10 = 0)
 19 + 6k    nb{k}_x            m       [-50, 50]        neighbour k (k-th nearest), position, follower frame, ahead
+                                                       (scanner: its track's, predicted to now; see below)
 20 + 6k    nb{k}_y            m       [-50, 50]        ... to port
 21 + 6k    nb{k}_u            m/s     [-20, 20]        its earth-frame velocity minus the follower's, follower frame
-22 + 6k    nb{k}_v            m/s     [-20, 20]        ... (0 while not yet estimated, see below)
+22 + 6k    nb{k}_v            m/s     [-20, 20]        ... (scanner: its track's; 0 while not yet estimated)
 23 + 6k    nb{k}_is_leader    -       {0, 1}           1 if neighbour k is the leader
 24 + 6k    nb{k}_mask         -       {0, 1}           1 if slot k holds a vehicle; else the slot is all zeros
 =========  =================  ======  ===============  ==============================================================
@@ -30,23 +31,31 @@ Under each ``sensing`` mode (:mod:`auvform_env.sensing`):
 - ``"ideal"`` (default): everything exact and current; the first 15 entries equal layout 1 bit for bit.
 - ``"scanner"``: the leader estimate is the pose of the last scan that saw the leader (range, bearing and
   relative heading turned into an earth-frame pose with the follower's own pose at the scan), held until the
-  next one that does; no leader velocities (entries 8-10 = 0, 18 = 0). Neighbours are those of the last scan,
-  held in the earth frame; their velocities are the difference of their positions in the last two scans that
-  saw them over the scan interval (the scanner tracks identities; noise sqrt(2) sigma_range / scan period), 0
-  at the first sighting.
+  next one that does; no leader velocities (entries 8-10 = 0, 18 = 0). Neighbours are those of the last scan
+  (ordered by its measured ranges), each followed by an alpha-beta track in the earth frame, keyed by vehicle
+  (the scanner tracks identities; :func:`track_gains`, :func:`track_update`): updated at each scan, its
+  velocity is entries 21-22 + 6k and its position, predicted to the current time with that velocity (p +
+  v (t - t_scan)), entries 19-20 + 6k. At a vehicle's first sighting the position is the scan's, held, and
+  the velocity 0; the second scan gives the two-scan difference, later ones the filter. A vehicle that drops
+  out of the scan (out of range or view, or no longer among the K nearest) loses its track and starts a new
+  one when seen again; a reset starts every track again. (Before the tracks: the last scan's positions,
+  held, and the difference of the last two scans, noise sqrt(2) sigma / scan period, e.g. 0.3-0.5 m/s at
+  1-3 m.)
 - ``"acoustic"``: the leader estimate is the last message received (pose and velocities at its send time, aged
   by ``msg_age``); neighbours (other followers only: the leader is known only by the modem) are exact.
 - ``"scanner+acoustic"``: pose from the scanner, velocities from the last message.
 
 A follower's own pose and velocities are taken as known exactly (its navigation: INS/DVL), so held
 earth-frame estimates are re-expressed in its current frame at every step. Nothing here dead-reckons the
-leader: that is the controller's estimator (:mod:`baselines.brains`), so analytic and learned followers get
-the same information. Rewards, ends and scores use the true state (:mod:`auvform_env.outcome`).
+leader estimate of entries 0-18 (the scanner's neighbour tracks above are predicted, the leader's entry of the
+neighbour block included): that is the controller's estimator (:mod:`baselines.brains`), so analytic and
+learned followers get the same information. Rewards, ends and scores use the true state (:mod:`auvform_env.outcome`).
 
 Cost: exact neighbours (ideal, acoustic) take N + 1 squared distances and one selection pass per follower,
 O(N^2 + N K) per env and step: at B = 1024 on one thread (``benchmarks/bench_perception.py``) ~0.7 ms per step
 at N = 5 (layout 1's kernel 0.3 ms) and ~22 ms at N = 64, about the world integration's cost there. With the
-scanner the entries of a scan are ordered once per scan (O(N K^2) per env) and re-expressed every step (O(N K));
+scanner the entries of a scan are ordered and their tracks updated once per scan (O(N K^2) per env; a square
+root per entry for the gains) and predicted and re-expressed every step (O(N K));
 the whole kernel takes ~0.4 ms at N = 5 and ~5.5 ms at N = 64; the O(N^2) scan itself runs at the scan rate in
 :mod:`auvform_env.sensing`.
 """
@@ -140,18 +149,21 @@ class Perception(NamedTuple):
     pose_ok: np.ndarray  # (B, N) bool
     vel_ok: np.ndarray  # (B, N) bool
     sc_id: np.ndarray  # (B, N, L) int64 vehicle of each entry of the last scan (0 leader, 1 + k follower k; -1 none)
-    sc_p: np.ndarray  # (B, N, L, 2) its earth-frame position at that scan (m)
-    sc_v: np.ndarray  # (B, N, L, 2) its earth-frame velocity estimate (m/s)
+    sc_p: np.ndarray  # (B, N, L, 2) its tracked earth-frame position at that scan (m; :func:`track_update`)
+    sc_v: np.ndarray  # (B, N, L, 2) its tracked earth-frame velocity (m/s)
     sc_vok: np.ndarray  # (B, N, L) bool: the velocity is estimated (seen in the scan before too)
     sc_r: np.ndarray  # (B, N, L) measured range (m): the ordering key
     sc_t: np.ndarray  # (B, N) time of the last scan (s)
     pv_id: np.ndarray  # (B, N, L) the scan before: ids
-    pv_p: np.ndarray  # (B, N, L, 2) and positions
+    pv_p: np.ndarray  # (B, N, L, 2) and tracked positions (m)
     best: np.ndarray  # (B, N, K + 1, 2) exact neighbours: scratch (squared distance, vehicle) of the K nearest so
     #                   far; scanner: [k, 1] the k-th nearest entry of the last scan, [K, 0] how many (held)
     nb_id: np.ndarray  # (B, N, K) int64 vehicle in each neighbour slot: 0 the leader, 1 + m follower m, -1 none
     veh: np.ndarray  # (B, 4, N + 1) scratch: earth-frame x, y, vx, vy of every vehicle (leader first)
     d2: np.ndarray  # (B, N + 1) scratch: squared distance of every vehicle from the follower at hand
+    sc_n: np.ndarray  # (B, N, L) scans fused into each entry's track (1 at the first sighting)
+    pv_v: np.ndarray  # (B, N, L, 2) the scan before: track velocities (m/s)
+    pv_n: np.ndarray  # (B, N, L) and scan counts
 
 
 def perception_buffers(B: int, N: int, K: int) -> Perception:
@@ -162,7 +174,7 @@ def perception_buffers(B: int, N: int, K: int) -> Perception:
                       np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=bool), ids(), z(B, N, L, 2),
                       z(B, N, L, 2), np.zeros((B, N, L), dtype=bool), z(B, N, L), z(B, N), ids(), z(B, N, L, 2),
                       z(B, N, K + 1, 2), np.full((B, N, K), -1, dtype=np.int64), z(B, 4, N + 1),
-                      z(B, N + 1))  # fmt: skip
+                      z(B, N + 1), z(B, N, L), z(B, N, L, 2), z(B, N, L))  # fmt: skip
 
 
 @inlined
@@ -177,9 +189,85 @@ def _write_neighbour(ob, k, dx, dy, dvx, dvy, c, s, is_leader):
     ob[q + 5] = 1.0
 
 
+# ---------------------------------------------------------------------------------------------- scan tracks
+TRACK_ACCEL = 5.0  # m/s^2: sigma_a of the tracks' manoeuvre model (:func:`track_gains`)
+TRACK_LAMBDA_MAX = 2.0 + math.sqrt(2.0)  # the tracking index at which Kalata's beta reaches 1 (track_gains)
+TRACK_SIGMA_MIN = 1e-9  # m: floor of the measurement noise (a noise-free scanner: Lambda beyond the cap)
+
+
+@inlined
+def track_gains(T, sigma):
+    """Steady alpha-beta gains of a scanned vehicle's track: scan interval T (s), measurement noise sigma (m,
+    per axis).
+
+    The alpha-beta filter with these gains is the steady-state Kalman filter of the constant-velocity model
+    with piecewise-constant white acceleration of deviation sigma_a = ``TRACK_ACCEL`` (Kalata 1984, "The
+    tracking index: a generalized parameter for alpha-beta and alpha-beta-gamma target trackers", IEEE T-AES
+    20(2), 174-182; Bar-Shalom, Li & Kirubarajan 2001, "Estimation with Applications to Tracking and
+    Navigation", Sec. 6.5): tracking index Lambda = sigma_a T^2 / sigma,
+
+        r = (4 + Lambda - sqrt(8 Lambda + Lambda^2)) / 4,   alpha = 1 - r^2,   beta = 2 (1 - r)^2
+
+    (equivalently Lambda^2 = beta^2 / (1 - alpha)). Beyond Lambda = 2 + sqrt 2 (beta = 1, alpha = 0.91; e.g. a
+    noise-free scanner) the track would react faster than the two-scan difference it replaces, towards the
+    marginally stable alpha = 1, beta = 2: there it is that difference, alpha = beta = 1 (deadbeat). At the
+    default 5 Hz scanner (T = 0.2 s, sigma from :func:`scan_sigma`) and sigma_a = 5 m/s^2: the difference for
+    a vehicle within ~2.3 m (sigma < 0.059 m), Lambda = 3.0 (alpha 0.90, beta 0.94) at 3 m (sigma 0.068 m),
+    1.2 (0.78, 0.57) at 10 m, 0.66 (0.68, 0.37) at 20 m: velocity noise 0.93, 0.47, 0.36 of the difference's
+    (Kalata's steady variances; tests/test_scan_tracker.py). The near vehicles, the ones the safety filter
+    acts on, are followed fastest. sigma_a = 5 m/s^2 is the order of the manoeuvres that matter: the leader's
+    brake after its start transient (3.5 -> 1.2 m/s in 0.3 s, ~7 m/s^2) and the followers' filtered commands
+    through the K = 10 1/s velocity loop. Measured under the filter (``lyapunov-3in+cbf``, scanner, F1,
+    F2-five, F2-3, disturbance @realistic and random-6, seeds 0-9, ``alpha2_scanner`` = 10): 0 collisions at
+    5 m/s^2; 1 at 2 m/s^2 (smoother tracks, 0.62 and 0.45 of the difference's noise at 1 and 3 m, but a
+    longer lag behind the brake); 1 with the two-scan difference, held between scans (the code before the
+    tracks). A constant-velocity Kalman filter proper would carry a 2x2
+    covariance per axis and track; at a fixed range its gains converge to these within a few scans, so the
+    steady gains (after the least-squares start of :func:`track_update`) give nearly its estimate at no
+    per-step cost and with no state beyond the position, velocity and scan count.
+    """
+    lam = TRACK_ACCEL * T * T / max(sigma, TRACK_SIGMA_MIN)
+    if lam >= TRACK_LAMBDA_MAX:
+        return 1.0, 1.0
+    r = (4.0 + lam - math.sqrt(8.0 * lam + lam * lam)) / 4.0
+    return 1.0 - r * r, 2.0 * (1.0 - r) * (1.0 - r)
+
+
+@inlined
+def track_update(px, py, vx, vy, n, zx, zy, T, sigma):
+    """One scan into a vehicle's track (earth frame): the track (px, py) (m), (vx, vy) (m/s) after n >= 1 scans,
+    the new measured position (zx, zy) (m) T (s) after the last, its noise sigma (m). Returns the new
+    (px, py, vx, vy).
+
+    Predict with constant velocity, correct by the innovation nu = z - (p + v T):
+
+        p <- p + v T + alpha nu,   v <- v + (beta / T) nu,
+
+    with the growing-memory least-squares gains of the (n + 1)-th scan, alpha_n = 2 (2n - 1) / (n (n + 1)),
+    beta_n = 6 / (n (n + 1)) (n = 2: alpha = beta = 1, the two-scan difference), floored at the steady gains
+    :func:`track_gains` (the start of :func:`baselines.estimators.growing_gains`).
+    """
+    a_ss, b_ss = track_gains(T, sigma)
+    m = n + 1.0
+    alpha = max(2.0 * (2.0 * m - 1.0) / (m * (m + 1.0)), a_ss)
+    beta = max(6.0 / (m * (m + 1.0)), b_ss)
+    qx, qy = px + vx * T, py + vy * T
+    nx, ny = zx - qx, zy - qy
+    return qx + alpha * nx, qy + alpha * ny, vx + beta / T * nx, vy + beta / T * ny
+
+
+@inlined
+def scan_sigma(rng, sig_r0, sig_rf, sig_b):
+    """Per-axis position noise (m) of a scan at measured range rng (m): the RMS of the along-range deviation
+    sig_r0 + sig_rf rng and the across-range one rng sig_b (:class:`~auvform_env.sensing.ScannerParams`)."""
+    sr = sig_r0 + sig_rf * rng
+    sb = rng * sig_b
+    return math.sqrt(0.5 * (sr * sr + sb * sb))
+
+
 @jitable
 def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sensed, ps, obs_v1, lo, hi, max_range,
-                   half_fov):  # fmt: skip
+                   half_fov, sig_r0, sig_rf, sig_b):  # fmt: skip
     """Layout 2 for the envs envs[i0:i1] after the world step (or a reset) and the sensors' step.
 
     mode: 0 ideal, 1 scanner, 2 acoustic, 3 scanner + acoustic. ``obs_v1`` is layout 1 of the same state and
@@ -326,10 +414,12 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                                      m == 0)  # fmt: skip
                     ps.nb_id[b, j, k] = m
             elif K > 0:
-                if sensed.scan_t[b, j] == tb:  # a new scan: its entries, with velocities from the scan before
+                if sensed.scan_t[b, j] == tb:  # a new scan: its entries, each into its vehicle's track
                     for m in range(L):
                         ps.pv_id[b, j, m] = ps.sc_id[b, j, m]
                         ps.pv_p[b, j, m, 0], ps.pv_p[b, j, m, 1] = ps.sc_p[b, j, m, 0], ps.sc_p[b, j, m, 1]
+                        ps.pv_v[b, j, m, 0], ps.pv_v[b, j, m, 1] = ps.sc_v[b, j, m, 0], ps.sc_v[b, j, m, 1]
+                        ps.pv_n[b, j, m] = ps.sc_n[b, j, m]
                     dt_scan = tb - ps.sc_t[b, j]
                     for m in range(L):
                         if m == 0:
@@ -345,15 +435,21 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                             continue
                         px, py = xj + cj * meas[3] - sj * meas[4], yj + sj * meas[3] + cj * meas[4]
                         ps.sc_id[b, j, m] = vid
-                        ps.sc_p[b, j, m, 0], ps.sc_p[b, j, m, 1] = px, py
                         ps.sc_r[b, j, m] = meas[0]
-                        ps.sc_v[b, j, m, 0] = ps.sc_v[b, j, m, 1] = 0.0
-                        ps.sc_vok[b, j, m] = False
+                        # a vehicle of the scan before continues its track; any other starts one here
+                        vx = vy = 0.0
+                        cnt = 0.0
                         for mm in range(L):
                             if ps.pv_id[b, j, mm] == vid and dt_scan > 0.0:
-                                ps.sc_v[b, j, m, 0] = (px - ps.pv_p[b, j, mm, 0]) / dt_scan
-                                ps.sc_v[b, j, m, 1] = (py - ps.pv_p[b, j, mm, 1]) / dt_scan
-                                ps.sc_vok[b, j, m] = True
+                                px, py, vx, vy = track_update(ps.pv_p[b, j, mm, 0], ps.pv_p[b, j, mm, 1],
+                                                              ps.pv_v[b, j, mm, 0], ps.pv_v[b, j, mm, 1],
+                                                              ps.pv_n[b, j, mm], px, py, dt_scan,
+                                                              scan_sigma(meas[0], sig_r0, sig_rf, sig_b))  # fmt: skip
+                                cnt = ps.pv_n[b, j, mm]
+                        ps.sc_p[b, j, m, 0], ps.sc_p[b, j, m, 1] = px, py
+                        ps.sc_v[b, j, m, 0], ps.sc_v[b, j, m, 1] = vx, vy
+                        ps.sc_n[b, j, m] = cnt + 1.0
+                        ps.sc_vok[b, j, m] = cnt > 0.0
                     ps.sc_t[b, j] = tb
                     # the K nearest entries by measured range (leader first on ties), once per scan: best[k, 1]
                     # holds entry k's index, best[K, 0] how many there are
@@ -374,15 +470,16 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                         ps.best[b, j, k, 1] = pick
                         count += 1
                     ps.best[b, j, K, 0] = count
-                for k in range(int(ps.best[b, j, K, 0])):  # the held entries, in the follower's current frame
+                age = tb - ps.sc_t[b, j]
+                for k in range(int(ps.best[b, j, K, 0])):  # the tracks, predicted to now, in the current frame
                     pick = int(ps.best[b, j, k, 1])
                     ps.nb_id[b, j, k] = ps.sc_id[b, j, pick]
                     vx = ps.sc_v[b, j, pick, 0]
                     vy = ps.sc_v[b, j, pick, 1]
-                    known = ps.sc_vok[b, j, pick]
-                    _write_neighbour(ob, k, ps.sc_p[b, j, pick, 0] - xj, ps.sc_p[b, j, pick, 1] - yj,
-                                     vx - vxj if known else 0.0, vy - vyj if known else 0.0, cj, sj,
-                                     ps.sc_id[b, j, pick] == 0)  # fmt: skip
+                    known = ps.sc_vok[b, j, pick]  # (else vx = vy = 0: the position is held)
+                    _write_neighbour(ob, k, ps.sc_p[b, j, pick, 0] + vx * age - xj,
+                                     ps.sc_p[b, j, pick, 1] + vy * age - yj, vx - vxj if known else 0.0,
+                                     vy - vyj if known else 0.0, cj, sj, ps.sc_id[b, j, pick] == 0)  # fmt: skip
             # under ideal sensing the formation block is layout 1's, clipped to the same bounds already
             for q in range(NB0 if mode == 0 else 0, ob.shape[0]):
                 ob[q] = min(max(ob[q], lo[q]), hi[q])
@@ -406,6 +503,7 @@ def _sense_perceive(y, t, slots, a, lo1, hi1, seen, sense_on, sP, sst, snz, sens
     batches of >= 64 envs on several threads); a call is opaque to that pass.
     """
     n_envs = envs.shape[0]
+    sig_r0, sig_rf, sig_b = sP.sig_r0, sP.sig_rf, sP.sig_b  # the scanner's noise: the tracks' gains
     for c in prange(n_chunks):
         i0, i1 = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
         observe_envs(i0, i1, y, t, slots, a, lo1, hi1, seen, envs, mode == 0)
@@ -413,7 +511,7 @@ def _sense_perceive(y, t, slots, a, lo1, hi1, seen, sense_on, sP, sst, snz, sens
             run_sensors(envs, i0, i1, t, y, reset, sP, sst, snz, sensed)
         if perceive_on:
             _perceive_envs(i0, i1, y, t, slots, a, seen.finite, seen.heading_cs, reset, envs, mode, sensed, ps,
-                           seen.obs, lo, hi, max_range, half_fov)  # fmt: skip
+                           seen.obs, lo, hi, max_range, half_fov, sig_r0, sig_rf, sig_b)  # fmt: skip
 
 
 _sense_perceive_serial = kernel(_sense_perceive)

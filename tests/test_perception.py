@@ -16,7 +16,7 @@ from auvform_env.batch import FormationBatch
 from auvform_env.config import EnvConfig
 from auvform_env.formation import slot_points
 from auvform_env.global_state import state_space
-from auvform_env.perceive import NB0, NBW
+from auvform_env.perceive import NB0, NBW, TRACK_ACCEL
 from auvform_env.sensing import MODES, TIME_TOL
 
 DT = 0.02  # EnvConfig's default control period
@@ -239,18 +239,37 @@ def test_scanner_without_noise_is_ideal_but_for_the_velocities():
 
 
 # ---------------------------------------------------------------------------------------------- scanner mode
+def track_step(p, v, n, z, dt, rng, sp):
+    """One scan into an alpha-beta track, from Kalata's relations (numpy; perceive.track_gains/track_update):
+    Lambda = sigma_a dt^2 / sigma, sigma the per-axis scan noise at range rng; alpha = 1 - r^2, beta = 2 (1 - r)^2
+    (alpha = beta = 1 beyond Lambda = 2 + sqrt 2), floored by the least-squares start of the (n + 1)-th scan."""
+    sr, sb = sp.sigma_range_m + sp.sigma_range_frac * rng, rng * sp.sigma_bearing_rad
+    lam = TRACK_ACCEL * dt * dt / max(math.sqrt(0.5 * (sr * sr + sb * sb)), 1e-9)
+    if lam >= 2.0 + math.sqrt(2.0):
+        a = b = 1.0
+    else:
+        r = (4.0 + lam - math.sqrt(8.0 * lam + lam * lam)) / 4.0
+        a, b = 1.0 - r * r, 2.0 * (1.0 - r) ** 2
+    m = n + 1.0
+    a, b = max(2.0 * (2.0 * m - 1.0) / (m * (m + 1.0)), a), max(6.0 / (m * (m + 1.0)), b)
+    q = p + v * dt
+    return q + a * (z - q), v + b / dt * (z - q)
+
+
 class ScannerReference:
     """The scanner-mode observation re-derived in numpy from ``batch.sensing.out`` and the follower's own pose:
     the leader pose of the last scan that saw it (earth frame), and the entries of the last scan (leader + the
-    K nearest followers) held in the earth frame, with velocities from the scan before."""
+    K nearest followers) as alpha-beta tracks in the earth frame (:func:`track_step`; a vehicle not in the scan
+    before starts a track at its scan, velocity unknown), predicted to the current time."""
 
-    def __init__(self, B, N, K):
+    def __init__(self, B, N, K, sp):
         self.K = K
+        self.sp = sp
         self.lead = np.zeros((B, N, 3))
         self.lead_t = np.zeros((B, N))
         self.lead_ok = np.zeros((B, N), dtype=bool)
         self.scan_t = np.full((B, N), -np.inf)
-        self.entries = [[[] for _ in range(N)] for _ in range(B)]  # (id, measured range, earth pos, earth vel)
+        self.entries = [[[] for _ in range(N)] for _ in range(B)]  # (id, range, earth pos, earth vel, scans)
 
     def reset(self, mask):
         self.lead_ok[mask] = False
@@ -276,9 +295,17 @@ class ScannerReference:
             for k in range(out.nbr.shape[2]):
                 if out.nbr_valid[b, j, k]:
                     seen.append((1 + out.nbr_id[b, j, k], out.nbr[b, j, k, 0], earth(out.nbr[b, j, k])))
-            prev = {vid: p for vid, _, p, _ in self.entries[b][j]}
+            prev = {e[0]: e for e in self.entries[b][j]}
             dt = t[b] - self.scan_t[b, j]
-            self.entries[b][j] = [(vid, r, p, (p - prev[vid]) / dt if vid in prev else None) for vid, r, p in seen]
+            entries = []
+            for vid, r, z in seen:
+                if vid in prev:
+                    _, _, p0, v0, n0 = prev[vid]
+                    p, v = track_step(p0, np.zeros(2) if v0 is None else v0, n0, z, dt, r, self.sp)
+                    entries.append((vid, r, p, v, n0 + 1))
+                else:
+                    entries.append((vid, r, z, None, 1))
+            self.entries[b][j] = entries
             self.scan_t[b, j] = t[b]
 
     def neighbours(self, batch):
@@ -290,7 +317,9 @@ class ScannerReference:
         for b in range(B):
             for j in range(N):
                 near = sorted(self.entries[b][j], key=lambda e: e[1])[: self.K]  # stable: leader first on ties
-                for k, (vid, _, p, v) in enumerate(near):
+                age = batch.t[b] - self.scan_t[b, j]
+                for k, (vid, _, p, v, _) in enumerate(near):
+                    p = p if v is None else p + v * age
                     out[b, j, k, :2] = to_body(p[0] - own[b, j, 0], p[1] - own[b, j, 1], own[b, j, 2])
                     if v is not None:
                         out[b, j, k, 2:4] = to_body(v[0] - ev[b, j, 0], v[1] - ev[b, j, 1], own[b, j, 2])
@@ -305,11 +334,11 @@ def test_scanner_leader_estimate_and_neighbours(mode, scanner):
     """Entries 0-4 and 11-15, 17 from the last scan that saw the leader (numpy, from batch.sensing.out and the
     follower's pose at that scan), re-expressed at every step in the follower's current frame (held between
     scans), pose age = t - that scan; velocities 8-10 and 16, 18 from the last message ("scanner+acoustic") or 0;
-    the neighbour block from the held scan entries."""
+    the neighbour block from the tracks of the scanned vehicles."""
     K = 3
     batch = make_batch("random", 3, n_neighbours=K, sensing={"mode": mode, "scanner": scanner},
                        random={"n_followers": 5})  # fmt: skip
-    ref = ScannerReference(batch.num_envs, batch.n, K)
+    ref = ScannerReference(batch.num_envs, batch.n, K, batch.config.sensing.scanner)
     ages, stale = [], 0
     for reset in run(batch, 400):
         ref.reset(reset)
@@ -338,8 +367,9 @@ def test_scanner_leader_estimate_and_neighbours(mode, scanner):
 
 
 def test_scanner_noise_statistics_through_the_env():
-    """Scanned positions (neighbour block, at the scans) minus the true ones: range error ~ N(0, sigma_range_m
-    + sigma_range_frac * range), bearing error ~ N(0, sigma_bearing), leader relative heading ~ N(0,
+    """Scanned positions (the scanner's output in the env, batch.sensing.out: the measurements the neighbour
+    tracks are fed with) minus the true ones: range error ~ N(0, sigma_range_m + sigma_range_frac * range),
+    bearing error ~ N(0, sigma_bearing), leader relative heading (observation entries 3-4) ~ N(0,
     sigma_heading); over ~1.5e5 samples of 256 envs, near and far ranges separately."""
     sc = {"sigma_range_m": 0.02, "sigma_range_frac": 0.03, "sigma_bearing_rad": float(np.deg2rad(2.0)),
           "sigma_heading_rad": float(np.deg2rad(4.0)), "rate_hz": 1.0 / DT}  # fmt: skip
@@ -355,22 +385,18 @@ def test_scanner_noise_statistics_through_the_env():
         assert (out.scan_t == t[:, None]).all()
         V = vehicles(batch.y)
         own = V[:, 1:]
-        nb = neighbour_block(batch.obs, 8).astype(float)
-        r_obs = np.hypot(nb[..., 0], nb[..., 1])
         assert out.leader_valid.all()
-        # identity of each entry: the leader by its flag, a follower by its scanned position in batch.sensing.out
-        same = (np.abs(nb[..., :, None, :2] - out.nbr[..., None, :, 3:5]) < 1e-4).all(-1)
-        same &= out.nbr_valid[..., None, :] & (nb[..., 4] == 0)[..., None] & (nb[..., 5] == 1)[..., None]
-        assert (same.sum(-1) <= 1).all()
-        fid = np.where(same.any(-1), np.take_along_axis(out.nbr_id, same.argmax(-1), -1) + 1, 0)  # 0 leader
-        used = nb[..., 5] == 1
-        assert used.sum(-1).min() == 5  # all 5 other vehicles were in view
-        tgt = np.take_along_axis(V[:, None], fid[..., None], axis=2)  # (B, N, 8, 6) the true target
+        # the leader's entry first, then the followers' (id 1 + m), as the tracks are keyed
+        meas = np.concatenate([out.leader[:, :, None], out.nbr], axis=2)  # (B, N, 1 + K, 5)
+        fid = np.concatenate([np.zeros(out.nbr_id.shape[:2] + (1,), dtype=int), out.nbr_id + 1], axis=2)
+        used = np.concatenate([out.leader_valid[..., None], out.nbr_valid], axis=2)
+        assert used.sum(-1).min() == 5  # all 5 other vehicles (the leader, 4 followers) were in view
+        tgt = np.take_along_axis(V[:, None], np.maximum(fid, 0)[..., None], axis=2)  # (B, N, 1 + K, 6)
         tx, ty = to_body(tgt[..., 0] - own[:, :, None, 0], tgt[..., 1] - own[:, :, None, 1], own[:, :, None, 2])
         rho = np.hypot(tx, ty)
         sig = sc["sigma_range_m"] + sc["sigma_range_frac"] * rho
-        z_r.append(((r_obs - rho) / sig)[used])
-        z_b.append((wrap(np.arctan2(nb[..., 1], nb[..., 0]) - np.arctan2(ty, tx)) / sc["sigma_bearing_rad"])[used])
+        z_r.append(((meas[..., 0] - rho) / sig)[used])
+        z_b.append((wrap(meas[..., 1] - np.arctan2(ty, tx)) / sc["sigma_bearing_rad"])[used])
         rho_all.append(rho[used])
         psi = np.arctan2(batch.obs[..., 3], batch.obs[..., 4]).astype(float)
         z_h.append(wrap(psi - (V[:, :1, 2] - own[..., 2])).ravel() / sc["sigma_heading_rad"])
