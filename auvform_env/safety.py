@@ -27,6 +27,21 @@ where a_j is the neighbour's acceleration: for the leader (which brakes hard aft
 3.5 -> 1.2 m/s within 0.3 s on F2-five) the difference of its perceived velocity over the last period when the
 neighbour block is current (ideal and acoustic sensing); the rest, and every a_j of another follower or under
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
+
+Under the scanner alpha2 is ``alpha2_scanner`` (10 1/s) instead. There the neighbour block is refreshed once
+per scan (5 Hz: the tracks of :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan
+can reveal at once what went unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4
+s late as a closing speed of ~2 m/s at ~1 m: the velocity-level condition psi_1 = h' + alpha1 h >= 0 is then
+found violated, and the second-order condition psi_1' + alpha2 psi_1 >= 0 restores it at the rate alpha2.
+At 2 1/s that takes ~0.5 s, 2.5 scans, in which the vehicles close by ~1 m, more than the gap (F2-five@realistic
+seeds 0, 2, 5 collided so); at 10 1/s, within half a scan period. 10 1/s is the velocity loop's K (Eq. 16), the
+fastest the relative-degree-2 model nu' = K (V_c - nu) can follow. A larger margin (0.5 m) does not help; a
+larger bound a_nb does, but only by holding every vehicle away from every other one even at rest (the
+condition then reads alpha1 alpha2 (|d|^2 - D^2) >= 2 |d| a_nb: a_nb = 2 m/s^2 keeps them 2.2 m apart, more
+than the slot spacing of most formations, and the formation errors grow to metres), whereas the larger
+alpha2 lets them closer at rest (0.63 m against 0.77 m) and cuts the filter's activity under the scanner by
+about a third. Ideal and acoustic sensing keep alpha2 (their neighbour block is current at every step; their
+results are unchanged). "Under the scanner": modes "scanner" and "scanner+acoustic".
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The yaw-rate command is left alone (it does not appear at this order).
 
@@ -88,18 +103,22 @@ class CBFParams:
         derivative model (nu' = K (V_c - nu)) is the one that matters.
     neighbour_accel (m/s^2): the bound a_nb on a perceived vehicle's acceleration (its controller is not
         known): 0.3 m/s^2, the order of the leader's turning accelerations on the paper's paths (u_d r_d).
+    alpha2_scanner (1/s): alpha2 under the scanner (module docstring): 10 1/s, the velocity loop's K, so that
+        a violation of the velocity-level condition revealed by a scan is restored within half a scan period.
     """
 
     margin_m: float = 0.3
     alpha1: float = 1.0
     alpha2: float = 2.0
     neighbour_accel: float = 0.3
+    alpha2_scanner: float = 10.0
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
         V.number(self, "alpha1", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "alpha2", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "neighbour_accel", lo=0.0, hi=1e3, unit="m/s^2")
+        V.number(self, "alpha2_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
 
     @classmethod
     def from_options(cls, value=None) -> CBFParams:
@@ -109,7 +128,7 @@ class CBFParams:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
-        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel"]
+        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -131,13 +150,16 @@ class SafetyRec(NamedTuple):
     v_v: float
     f_u: float  # force limits (N; inf = none)
     f_v: float
+    k1_scan: float  # alpha1 + alpha2_scanner (1/s): k1 under the scanner
+    k0_scan: float  # alpha1 alpha2_scanner (1/s^2)
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
     sp, fm = limits.speed, limits.force
     return SafetyRec(float(safety_radius) + params.margin_m, params.alpha1 + params.alpha2,
                      params.alpha1 * params.alpha2, params.neighbour_accel, gains.K1, gains.K2, float(scale[0]),
-                     float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]))  # fmt: skip
+                     float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]),
+                     params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -308,6 +330,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
     # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
     # inside a prange body (numba #5872, #7135, #10338; found in perceive.py)
     s_vel, s_t, s_phi = st.vel, st.t, st.phi
+    k1, k0 = (rec.k1, rec.k0) if estimate else (rec.k1_scan, rec.k0_scan)  # the scanner's rates (docstring)
     for c in prange(n_chunks):
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
@@ -349,7 +372,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     hd = 2.0 * (dx * wu + dy * wv)
                     rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
                            + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
-                           - 2.0 * dn * rec.a_nb + rec.k1 * hd + rec.k0 * h)  # fmt: skip
+                           - 2.0 * dn * rec.a_nb + k1 * hd + k0 * h)  # fmt: skip
                     a0, a1 = 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v
                     na = math.sqrt(a0 * a0 + a1 * a1)
                     if na <= 0.0:  # on top of each other: no command direction helps

@@ -214,7 +214,7 @@ def test_bad_filter_options_name_the_field(opts, match):
 
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
-    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel) == (0.3, 1.0, 2.0, 0.3)
+    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner) == (0.3, 1.0, 2.0, 0.3, 10.0)
 
 
 def test_filter_parallel_batch_equals_serial():
@@ -242,3 +242,27 @@ def test_filter_parallel_batch_equals_serial():
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
     assert out[0][2] > 0 and np.isfinite(out[0][1]).any()
+
+
+@pytest.mark.parametrize("mode", ["ideal", "acoustic", "scanner", "scanner+acoustic"])
+def test_alpha2_scanner_acts_only_under_the_scanner(mode):
+    """``alpha2_scanner`` replaces alpha2 in the scanner modes only: under ideal and acoustic sensing another
+    value changes nothing, bit for bit; under the scanner it changes the filtered commands (the filter acts)."""
+    from auvform_env.batch import FormationBatch
+
+    runs = []
+    for a2s in (10.0, 3.0):
+        b = FormationBatch(EnvConfig(scenario="F2-five", limits="realistic", safety_filter="cbf", sensing=mode,
+                                     cbf={"alpha2_scanner": a2s}, lost_bound=1e3), 2)  # fmt: skip
+        b.reset(seed=3)
+        rng = np.random.default_rng(0)
+        a = np.zeros((2, 5, 3))
+        active = 0
+        for _ in range(200):
+            a = np.clip(0.9 * a + 0.4 * rng.standard_normal(a.shape), -1.0, 1.0)
+            _, _, _, _, info = b.step(a.copy())
+            active += int(info["filter_active"].sum())
+        runs.append((b.y.copy(), active))
+    assert runs[0][1] > 0 and runs[1][1] > 0
+    same = np.array_equal(runs[0][0], runs[1][0])
+    assert same == (mode in ("ideal", "acoustic"))
