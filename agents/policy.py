@@ -321,7 +321,9 @@ def export_policy(model, vecnormalize, meta: dict | None, path: str, config=None
                          f"{layout.dim} entries, but the network takes {width}")  # fmt: skip
     if vecnormalize is not None and getattr(vecnormalize, "norm_obs", False):
         arrays["obs_mean"] = np.asarray(vecnormalize.obs_rms.mean, dtype=np.float64)[:local_dim]
-        arrays["obs_var"] = np.asarray(vecnormalize.obs_rms.var, dtype=np.float64)[:local_dim]
+        # a GainVecNormalize (agents.engines.sb3, error_obs_gain) folds its gain into the variance
+        var = vecnormalize.exported_obs_var() if hasattr(vecnormalize, "exported_obs_var") else vecnormalize.obs_rms.var
+        arrays["obs_var"] = np.asarray(var, dtype=np.float64)[:local_dim]
         arrays["obs_clip"] = np.array(float(vecnormalize.clip_obs))
         arrays["obs_eps"] = np.array(float(vecnormalize.epsilon))
     else:

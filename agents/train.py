@@ -116,7 +116,11 @@ class TrainConfig:
     """0: ungated residual; > 0: the correction is scaled by tanh(|e_xy| / residual_gate_m), so it vanishes
     on the formation and the Lyapunov law (and its local certificate) is untouched there"""
     learning_rate: float = 3e-4
-    """Adam learning rate (constant, so that resuming needs no schedule state)"""
+    """Adam learning rate (constant unless learning_rate_final is given)"""
+    learning_rate_final: float | None = None
+    """sb3 only: anneal the learning rate linearly from learning_rate at the run's step 0 to this value at
+    total_timesteps (a function of the step count only, so a resumed run continues the same schedule; a
+    fine-tuning run, --init-from, starts its own at learning_rate); None (default): constant learning_rate"""
     n_steps: int = 128
     """rollout length per environment; one rollout is n_steps x num_scenarios x n_followers steps"""
     batch_size: int = 2048
@@ -151,6 +155,12 @@ class TrainConfig:
     follower's true position error, m), a term whose gradient does not vanish at the slot as Eq. 24's e^2 does;
     0 (default) leaves the training reward unchanged; the env's Eq. 24 reward is as is (monitor.csv then logs
     the shaped reward; the held-out evaluation and curve.csv are unaffected)"""
+    error_obs_gain: float = 1.0
+    """sb3 only: multiply the normalised e_x, e_y (the first two observation entries, every layout) by this
+    before VecNormalize's clip, so that the few-centimetre errors near the slot are not ~0.01 of the network's
+    input scale (their std over training is ~2 m); errors beyond clip_obs x std / gain then saturate. The exported
+    policy folds it into obs_var (exactly), so the policy file's format and its evaluation are unchanged;
+    1 (default): plain VecNormalize"""
     init_from: str | None = None
     """start from the final policy and VecNormalize statistics of this earlier run directory (fine-tuning);
     the hyper-parameters, optimiser and step count are this run's own"""
@@ -248,6 +258,18 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        v = self.learning_rate_final
+        if v is not None:
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"learning_rate_final must be a finite number >= 0 or None, got {v!r}")
+            if self.engine != "sb3":
+                raise ValueError(f"learning_rate_final is implemented by the sb3 engine only, "
+                                 f"got engine={self.engine!r}")  # fmt: skip
+        g = self.error_obs_gain
+        if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
+            raise ValueError(f"error_obs_gain must be a finite number in (0, 1e3], got {g!r}")
+        if g != 1 and self.engine != "sb3":
+            raise ValueError(f"error_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
         w = self.abs_error_weight
         if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 1e6):
             raise ValueError(f"abs_error_weight must be a finite number in [0, 1e6], got {w!r}")

@@ -160,6 +160,38 @@ class TrainingReward(VecEnvWrapper):
         return obs, rew * self.scale, done, infos
 
 
+ERROR_DIMS = (0, 1)
+"""e_x, e_y: the first two entries of every observation layout (auvform_env.observe)"""
+
+
+class GainVecNormalize(VecNormalize):
+    """VecNormalize whose normalised e_x, e_y are multiplied by ``obs_gain`` before the clip
+    (:attr:`TrainConfig.error_obs_gain`). :func:`exported_obs_var` folds the gain into the variance that
+    :func:`agents.policy.export_policy` writes: ``(var + eps) / gain^2 - eps``, so that the policy file's
+    ``(x - mean) / sqrt(obs_var + eps)`` is exactly this normalisation."""
+
+    def __init__(self, venv, obs_gain: float = 1.0, **kwargs):
+        super().__init__(venv, **kwargs)
+        self.obs_gain = float(obs_gain)
+
+    def gain_vector(self, dim: int) -> np.ndarray:
+        g = np.ones(dim)
+        g[list(ERROR_DIMS)] = self.obs_gain
+        return g
+
+    def _normalize_obs(self, obs, obs_rms):
+        z = (obs - obs_rms.mean) / np.sqrt(obs_rms.var + self.epsilon) * self.gain_vector(obs_rms.mean.shape[-1])
+        return np.clip(z, -self.clip_obs, self.clip_obs)
+
+    def _unnormalize_obs(self, obs, obs_rms):
+        return obs / self.gain_vector(obs_rms.mean.shape[-1]) * np.sqrt(obs_rms.var + self.epsilon) + obs_rms.mean
+
+    def exported_obs_var(self) -> np.ndarray:
+        var = np.asarray(self.obs_rms.var, dtype=np.float64)
+        g = self.gain_vector(var.shape[-1])
+        return (var + self.epsilon) / g**2 - self.epsilon
+
+
 def _monitor_elapsed(path: str) -> float:
     """The ``t`` (s since the monitor started) of the last episode in an existing monitor.csv (0 if none)."""
     last = 0.0
@@ -214,13 +246,32 @@ def _sb3_class(cfg):
     return getattr(stable_baselines3, algorithms.get(cfg.algorithm).sb3_class)
 
 
+class LinearLR:
+    """SB3 learning-rate schedule: ``start`` at progress_remaining 1 (the run's first step), ``end`` at 0 (its
+    total_timesteps; the last rollout, rounded up past it, stays at ``end``). A module-level class, so that
+    model.zip pickles it by reference and a resumed run gets the same schedule."""
+
+    def __init__(self, start: float, end: float):
+        self.start, self.end = float(start), float(end)
+
+    def __call__(self, progress_remaining: float) -> float:
+        p = min(max(float(progress_remaining), 0.0), 1.0)
+        return self.end + (self.start - self.end) * p
+
+
+def learning_rate(cfg):
+    """SB3's ``learning_rate`` for ``cfg``: the constant, or :class:`LinearLR` with ``learning_rate_final``."""
+    final = getattr(cfg, "learning_rate_final", None)
+    return cfg.learning_rate if final is None else LinearLR(cfg.learning_rate, final)
+
+
 def _new_model(cfg, vecnorm):
     """A fresh model of ``cfg``'s algorithm: its policy from the algorithm entry, the shared hyper-parameters."""
     shared = dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)), activation_fn=torch.nn.Tanh,
                   log_std_init=cfg.log_std_init)  # fmt: skip
     policy, policy_kwargs = algorithms.get(cfg.algorithm).policy(cfg.env_config().layout.dim, shared)
     return _sb3_class(cfg)(
-        policy, vecnorm, tensorboard_log=cfg.out_dir, policy_kwargs=policy_kwargs, learning_rate=cfg.learning_rate,
+        policy, vecnorm, tensorboard_log=cfg.out_dir, policy_kwargs=policy_kwargs, learning_rate=learning_rate(cfg),
         n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
         gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef,
         max_grad_norm=cfg.max_grad_norm, seed=cfg.seed, device="cpu", verbose=cfg.verbose,
@@ -229,7 +280,11 @@ def _new_model(cfg, vecnorm):
 
 def _start(cfg, venv):
     """(model, VecNormalize) of a new run; with ``init_from``, that run's policy and observation statistics."""
-    vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0)
+    gain = getattr(cfg, "error_obs_gain", 1.0)
+    if gain == 1:
+        vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0)
+    else:
+        vecnorm = GainVecNormalize(venv, obs_gain=gain, norm_obs=True, norm_reward=False, clip_obs=10.0)
     model = _new_model(cfg, vecnorm)
     if cfg.init_from:
         check_init_from_layout(cfg)
