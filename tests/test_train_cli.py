@@ -264,6 +264,18 @@ def test_the_makefile_policies_commands_parse():
     assert cfg.residual and cfg.random_options["mass_factor_range"] == [1.0, 16.0]
 
 
+def test_the_ppo_f1_recipe_command_parses():
+    import shlex
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = open(os.path.join(root, "agents", "recipes", "ppo_f1.sh")).read().replace("\\\n", " ")
+    (cmd,) = [line.split("-m agents.train", 1)[1] for line in text.splitlines() if "-m agents.train" in line]
+    cmd = cmd.replace('"$SEED"', "0").replace('"$OUT"', "runs/ppo_f1_s0")
+    cfg = tr.parse_args(shlex.split(cmd)).config
+    assert (cfg.obs_layout, cfg.total_timesteps, cfg.abs_error_weight) == (1, 4_000_000, 3.0)
+    assert (cfg.error_obs_gain, cfg.learning_rate, cfg.learning_rate_final) == (5.0, 3e-4, 0.0)
+
+
 def test_an_older_config_json_still_loads():
     new = ("engine", "algorithm", "num_env_runners", "address", "status_every")
     old = {k: v for k, v in tr.TrainConfig().to_json().items() if k not in new}
