@@ -10,7 +10,7 @@ from agents.evaluate import evaluate
 
 # controller -> stated F1@realistic steady RMS (m), agents/policies/README.md and the top-level README; the
 # residual-safe policy, trained under the CBF filter, runs under it (docs/results/safety.md)
-STATED = {"ppo": 0.0936, "residual": 0.000449, "residual-safe+cbf": 0.000449}
+STATED = {"ppo": 0.0936, "ppo-f1": 0.0425, "residual": 0.000449, "residual-safe+cbf": 0.000449}
 TOLERANCE = 0.10  # relative
 
 
@@ -26,3 +26,11 @@ def test_shipped_policy_reaches_its_stated_f1_figure(controller):
 def test_shipped_ppo_meets_the_target():
     (row,) = evaluate(["ppo"], ["F1"], [0], limits="realistic")
     assert row["steady_rms_m"] <= 0.10  # the issue's target for the plain PPO follower
+
+
+def test_shipped_ppo_f1_meets_the_from_scratch_target():
+    """agents/recipes/ppo_f1.sh's seed-0 policy: issue 12's PPO-from-scratch target on F1 under the realistic
+    limits (<= 0.05 m) on every perturbed start of the evaluation."""
+    rows = evaluate(["ppo-f1"], ["F1"], [0, 1, 2], limits="realistic")
+    assert all(not r["terminated_early"] for r in rows)
+    assert max(r["steady_rms_m"] for r in rows) <= 0.05
