@@ -70,7 +70,8 @@ def _ring_slots(rng, n, r0, gap):
     rho, bear = [], []
     r = r0
     while len(rho) < n:
-        m = max(1, int(math.pi / math.asin(min(1.0, gap / (2.0 * r)))))
+        # how many fit on this ring at chord >= gap (all that are left when no gap is asked)
+        m = n - len(rho) if gap <= 0.0 else max(1, int(math.pi / math.asin(min(1.0, gap / (2.0 * r)))))
         k = min(m, n - len(rho))
         rot = rng.uniform(-math.pi, math.pi)
         rho += [r] * k

@@ -276,3 +276,17 @@ def test_trusted_needs_every_field():
 
     with pytest.raises(ValueError, match="omega_s"):
         trusted(Slot, rho_d=1.0, phibar=0.0, kappa=0.0)
+
+
+def test_ring_fallback_without_a_gap_places_every_follower():
+    """No flyable layout (slots 1 km out under the realistic surge limit) and no gap asked (min_slot_gap 0, no
+    safety gap): the ring fallback puts every follower on the first ring, evenly, instead of dividing by zero."""
+    from auvform_env.random_family import RandomSpec, random_scenario
+
+    spec = RandomSpec(n_followers=3, rho_range=(1e3, 1e3), min_slot_gap=0.0)
+    s = random_scenario(np.random.default_rng(0), spec, "realistic", 0.0)
+    rho = np.array([sl.rho_d for sl in s.slots])
+    bear = np.array([sl.phibar for sl in s.slots])
+    assert np.allclose(rho, 1e3)
+    gaps = np.sort(np.mod(bear - bear[0], 2 * np.pi))
+    assert np.allclose(np.diff(np.append(gaps, 2 * np.pi)), 2 * np.pi / 3)
