@@ -239,6 +239,16 @@ def track_gains(T, sigma):
 
 
 @inlined
+def growing_gains(n, alpha_ss, beta_ss):
+    """Alpha-beta gains for the n-th fused measurement (n >= 2; scalars or arrays): the growing-memory
+    least-squares start alpha_n = 2 (2n - 1) / (n (n + 1)), beta_n = 6 / (n (n + 1)) (n = 2: alpha = beta = 1, the
+    two-measurement difference), floored at the steady values. One copy for the scanner's tracks here and the
+    leader estimator of :mod:`baselines.estimators`."""
+    n = np.maximum(n * 1.0, 2.0)
+    return np.maximum(2.0 * (2.0 * n - 1.0) / (n * (n + 1.0)), alpha_ss), np.maximum(6.0 / (n * (n + 1.0)), beta_ss)
+
+
+@inlined
 def track_update(px, py, vx, vy, n, zx, zy, T, sigma):
     """One scan into a vehicle's track (earth frame): the track (px, py) (m), (vx, vy) (m/s) after n >= 1 scans,
     the new measured position (zx, zy) (m) T (s) after the last, its noise sigma (m). Returns the new
@@ -248,14 +258,11 @@ def track_update(px, py, vx, vy, n, zx, zy, T, sigma):
 
         p <- p + v T + alpha nu,   v <- v + (beta / T) nu,
 
-    with the growing-memory least-squares gains of the (n + 1)-th scan, alpha_n = 2 (2n - 1) / (n (n + 1)),
-    beta_n = 6 / (n (n + 1)) (n = 2: alpha = beta = 1, the two-scan difference), floored at the steady gains
-    :func:`track_gains` (the start of :func:`baselines.estimators.growing_gains`).
+    with the growing-memory gains of the (n + 1)-th scan (:func:`growing_gains`: n = 1 gives the two-scan
+    difference), floored at the steady gains :func:`track_gains`.
     """
     a_ss, b_ss = track_gains(T, sigma)
-    m = n + 1.0
-    alpha = max(2.0 * (2.0 * m - 1.0) / (m * (m + 1.0)), a_ss)
-    beta = max(6.0 / (m * (m + 1.0)), b_ss)
+    alpha, beta = growing_gains(n + 1.0, a_ss, b_ss)
     qx, qy = px + vx * T, py + vy * T
     nx, ny = zx - qx, zy - qy
     return qx + alpha * nx, qy + alpha * ny, vx + beta / T * nx, vy + beta / T * ny

@@ -88,6 +88,7 @@ from typing import NamedTuple
 import numpy as np
 
 from auvform_env.dynamics import wrap_angle
+from auvform_env.perceive import growing_gains  # noqa: F401 - the one copy; re-exported here
 
 KAPPA_MIN_JUMP = 0.02  # rad: smallest held-heading jump used to identify kappa (float32 rounding -> ~1e-5 error)
 
@@ -140,13 +141,6 @@ def identify_kappa(dphi_d, dh, phi_d_rate, r_obs, dt, kappa):
     den = dh - r_obs * dt
     ok = np.abs(den) > KAPPA_MIN_JUMP
     return np.where(ok, (phi_d_rate * dt - dphi_d) / np.where(ok, den, 1.0), kappa)
-
-
-def growing_gains(n, alpha_ss, beta_ss):
-    """Alpha-beta gains for the n-th fused measurement (n >= 2): the growing-memory least-squares start
-    alpha_n = 2 (2n - 1) / (n (n + 1)), beta_n = 6 / (n (n + 1)), floored at the steady values."""
-    n = np.maximum(np.asarray(n, dtype=float), 2.0)
-    return np.maximum(2.0 * (2.0 * n - 1.0) / (n * (n + 1.0)), alpha_ss), np.maximum(6.0 / (n * (n + 1.0)), beta_ss)
 
 
 def alpha_beta_noise_ratios(alpha, beta):
