@@ -42,6 +42,16 @@ than the slot spacing of most formations, and the formation errors grow to metre
 alpha2 lets them closer at rest (0.63 m against 0.77 m) and cuts the filter's activity under the scanner by
 about a third. Ideal and acoustic sensing keep alpha2 (their neighbour block is current at every step; their
 results are unchanged). "Under the scanner": modes "scanner" and "scanner+acoustic".
+
+Under ideal and acoustic sensing the rate of the second condition is asymmetric: alpha2 while psi_1 >= 0 and
+``alpha2_recover`` (10 1/s) once psi_1 < 0, i.e. the extended class-K function alpha(psi_1) = alpha2 psi_1
+for psi_1 >= 0, alpha2_recover psi_1 below (continuous and strictly increasing, which is all the HOCBF argument
+needs; it need not be odd). Where the velocity-level condition holds, nothing changes (the same sum, bit for
+bit); where a vehicle is already closing faster than alpha1 h / |h'| allows, e.g. the unfiltered leader spinning
+at ~3 rad/s after a stop-and-turn and closing on a follower at 2.5 m/s from 2.3 m (random-6 seed 9, 0.2997 m
+with one rate), the filter restores the condition within about 0.1 s instead of 0.5 s. A symmetric alpha2 = 10
+also removes that collision but lets vehicles closer at rest and loses the formation on uncertainty@realistic
+(10/10 seeds, docs/results/safety.md); the asymmetric rate keeps every converged cell's steady RMS.
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The yaw-rate command is left alone (it does not appear at this order).
 
@@ -105,6 +115,8 @@ class CBFParams:
         known): 0.3 m/s^2, the order of the leader's turning accelerations on the paper's paths (u_d r_d).
     alpha2_scanner (1/s): alpha2 under the scanner (module docstring): 10 1/s, the velocity loop's K, so that
         a violation of the velocity-level condition revealed by a scan is restored within half a scan period.
+    alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
+        docstring): 10 1/s, the velocity loop's K as alpha2_scanner; alpha2_recover = alpha2 gives one rate.
     """
 
     margin_m: float = 0.3
@@ -112,6 +124,7 @@ class CBFParams:
     alpha2: float = 2.0
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 10.0
+    alpha2_recover: float = 10.0
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
@@ -119,6 +132,7 @@ class CBFParams:
         V.number(self, "alpha2", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "neighbour_accel", lo=0.0, hi=1e3, unit="m/s^2")
         V.number(self, "alpha2_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
+        V.number(self, "alpha2_recover", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
 
     @classmethod
     def from_options(cls, value=None) -> CBFParams:
@@ -128,7 +142,7 @@ class CBFParams:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
-        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner"]
+        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -152,6 +166,9 @@ class SafetyRec(NamedTuple):
     f_v: float
     k1_scan: float  # alpha1 + alpha2_scanner (1/s): k1 under the scanner
     k0_scan: float  # alpha1 alpha2_scanner (1/s^2)
+    a1: float  # alpha1 (1/s)
+    k1_rec: float  # alpha1 + alpha2_recover (1/s): k1 where psi_1 = h' + alpha1 h < 0 (ideal, acoustic)
+    k0_rec: float  # alpha1 alpha2_recover (1/s^2)
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
@@ -159,7 +176,9 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
     return SafetyRec(float(safety_radius) + params.margin_m, params.alpha1 + params.alpha2,
                      params.alpha1 * params.alpha2, params.neighbour_accel, gains.K1, gains.K2, float(scale[0]),
                      float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]),
-                     params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner)  # fmt: skip
+                     params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner,
+                     params.alpha1, params.alpha1 + params.alpha2_recover,
+                     params.alpha1 * params.alpha2_recover)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -331,6 +350,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
     # inside a prange body (numba #5872, #7135, #10338; found in perceive.py)
     s_vel, s_t, s_phi = st.vel, st.t, st.phi
     k1, k0 = (rec.k1, rec.k0) if estimate else (rec.k1_scan, rec.k0_scan)  # the scanner's rates (docstring)
+    k1r, k0r = (rec.k1_rec, rec.k0_rec) if estimate else (rec.k1_scan, rec.k0_scan)
     for c in prange(n_chunks):
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
@@ -372,7 +392,13 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     hd = 2.0 * (dx * wu + dy * wv)
                     rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
                            + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
-                           - 2.0 * dn * rec.a_nb + k1 * hd + k0 * h)  # fmt: skip
+                           - 2.0 * dn * rec.a_nb)  # fmt: skip
+                    # the class-K rate of psi_1 = h' + alpha1 h: alpha2 while psi_1 >= 0, alpha2_recover once it is
+                    # violated (an extended class-K function need not be odd; continuous at psi_1 = 0)
+                    if hd + rec.a1 * h >= 0.0:
+                        rhs = rhs + k1 * hd + k0 * h  # the sum in the order of the one-rate build
+                    else:
+                        rhs = rhs + k1r * hd + k0r * h
                     a0, a1 = 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v
                     na = math.sqrt(a0 * a0 + a1 * a1)
                     if na <= 0.0:  # on top of each other: no command direction helps

@@ -204,6 +204,8 @@ def test_barrier_derivatives_against_finite_differences():
     ({"safety_filter": "cbf", "n_neighbours": 0}, "n_neighbours"),
     ({"cbf": {"alpha1": 0.0}}, "alpha1"),
     ({"cbf": {"margin_m": -1.0}}, "margin_m"),
+    ({"cbf": {"alpha2_recover": 0.0}}, "alpha2_recover"),
+    ({"cbf": {"alpha2_recover": float("nan")}}, "alpha2_recover"),
     ({"cbf": {"gain": 1.0}}, "gain"),
     ({"cbf": 3}, "cbf"),
 ])  # fmt: skip
@@ -214,7 +216,8 @@ def test_bad_filter_options_name_the_field(opts, match):
 
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
-    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner) == (0.3, 1.0, 2.0, 0.3, 10.0)
+    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha2_recover) == (
+        0.3, 1.0, 2.0, 0.3, 10.0, 10.0)
 
 
 def test_filter_parallel_batch_equals_serial():
@@ -266,3 +269,67 @@ def test_alpha2_scanner_acts_only_under_the_scanner(mode):
     assert runs[0][1] > 0 and runs[1][1] > 0
     same = np.array_equal(runs[0][0], runs[1][0])
     assert same == (mode in ("ideal", "acoustic"))
+
+
+def _filtered_run(mode, cbf, steps=200):
+    from auvform_env.batch import FormationBatch
+
+    b = FormationBatch(EnvConfig(scenario="F2-five", limits="realistic", safety_filter="cbf", sensing=mode, cbf=cbf,
+                                 lost_bound=1e3), 2)  # fmt: skip
+    b.reset(seed=3)
+    rng = np.random.default_rng(0)
+    a = np.zeros((2, 5, 3))
+    active = 0
+    for _ in range(steps):
+        a = np.clip(0.9 * a + 0.4 * rng.standard_normal(a.shape), -1.0, 1.0)
+        _, _, _, _, info = b.step(a.copy())
+        active += int(info["filter_active"].sum())
+    return b.y.copy(), active
+
+
+@pytest.mark.parametrize("mode", ["scanner", "scanner+acoustic"])
+def test_alpha2_recover_changes_nothing_under_the_scanner(mode):
+    """The scanner modes use alpha2_scanner on both sides of psi_1 = 0, so another ``alpha2_recover`` changes
+    nothing there, bit for bit (its effect under ideal sensing: the head-on test below)."""
+    (y0, n0), (y1, n1) = _filtered_run(mode, {"alpha2_recover": 10.0}), _filtered_run(mode, {"alpha2_recover": 3.0})
+    assert n0 > 0 and n1 > 0
+    assert np.array_equal(y0, y1)
+
+
+def _head_on_rows(psi1_negative):
+    """One filter call on two vehicles head-on: follower 1 drives at the leader, which holds still ahead of it.
+    Returns the filtered surge command for alpha2_recover in (2, 10)."""
+    from auvform_env.batch import FormationBatch
+
+    out = []
+    for rec in (2.0, 10.0):
+        sc = get_scenario("F1").with_options(slots=(get_scenario("F1").slots[0],),
+                                             followers0=((-3.0, 0.0, 0.0, 0.0, 0.0, 0.0),),
+                                             leader0=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
+        b = FormationBatch(EnvConfig(scenario=sc, limits="none", safety_filter="cbf",
+                                     cbf={"alpha2_recover": rec, "neighbour_accel": 0.0}), 1)  # fmt: skip
+        b.reset(seed=0)
+        # the follower already closes at 2 m/s from 1.2 m (psi_1 = h' + h = -4.8 + 0.72 < 0) or at 0.2 m/s
+        # from 2 m (psi_1 > 0); the leader is put back at rest at the origin each time
+        d, w = (1.2, 2.0) if psi1_negative else (2.0, 0.2)
+        b.y[0, :6] = 0.0
+        b.y[0, 6:12] = (-d, 0.0, 0.0, w, 0.0, 0.0)
+        b._observe(b._all, True)
+        b.filter_memory.t[:] = -np.inf
+        u = np.empty((1, 1, 3))
+        u[0, 0] = (3.0, 0.0, 0.0)
+        from auvform_env.safety import filter_commands
+
+        filter_commands(u, b.y, b.t, b.perceived.obs, b.perceived.nb_id, b.filter_memory, True, 0.02, b.safety,
+                        b.plant, b.filter_active, b.filter_correction, b.filter_infeasible)  # fmt: skip
+        out.append(float(u[0, 0, 0]))
+    return out
+
+
+def test_alpha2_recover_brakes_harder_only_once_psi1_is_violated():
+    """psi_1 < 0 (closing fast): the recover rate asks for a smaller surge command than alpha2; psi_1 >= 0: the
+    rate is alpha2 whatever alpha2_recover is (the same command, bit for bit)."""
+    slow, fast = _head_on_rows(True)
+    assert fast < slow < 3.0
+    a, b = _head_on_rows(False)
+    assert a == b < 3.0  # the filter acts there too, at the same rate
