@@ -333,3 +333,26 @@ def test_alpha2_recover_brakes_harder_only_once_psi1_is_violated():
     assert fast < slow < 3.0
     a, b = _head_on_rows(False)
     assert a == b < 3.0  # the filter acts there too, at the same rate
+
+
+def test_the_f3_2_start_transient_can_be_escaped():
+    """F3-2 without limits, start perturbed (evaluation seed 4): the leader's start transient (about 10 m/s within
+    0.08 s) runs into follower 1 under the filter, but the cell is not infeasible: the constant command (full
+    reverse, full sway to starboard, full turn rate) keeps it 0.57 m from the leader at every step (a search over
+    1089 constant commands in the box; docs/results/safety.md). The filter's one-step QP moves it straight away
+    along the barrier's gradient instead, where the faster leader catches it."""
+    from agents.evaluate import episode_scenario, resolve_spec
+    from auvform_env.batch import FormationBatch
+
+    scen = episode_scenario(resolve_spec("F3-2@none"), 4, "none", 0.5)
+    cmds = np.array([[0.0, 0.0, 0.0], [1.0, -1.0, 0.0], [-1.0, -1.0, 1.0]])
+    b = FormationBatch(EnvConfig(scenario=scen, limits="none", on_collision="continue", lost_bound=1e3), len(cmds))
+    b.reset(seed=4)
+    dmin = np.full(len(cmds), np.inf)
+    for _ in range(40):
+        a = np.zeros((len(cmds), b.n, 3))
+        a[:, 0] = cmds
+        b.step(a)
+        dmin = np.minimum(dmin, np.hypot(b.y[:, 0] - b.y[:, 6], b.y[:, 1] - b.y[:, 7]))
+    assert dmin[0] < 0.3 and dmin[1] < 0.3  # holding still or running ahead: hit
+    assert dmin[2] > 0.5  # reversing beside it while turning: missed
