@@ -52,8 +52,24 @@ at ~3 rad/s after a stop-and-turn and closing on a follower at 2.5 m/s from 2.3 
 with one rate), the filter restores the condition within about 0.1 s instead of 0.5 s. A symmetric alpha2 = 10
 also removes that collision but lets vehicles closer at rest and loses the formation on uncertainty@realistic
 (10/10 seeds, docs/results/safety.md); the asymmetric rate keeps every converged cell's steady RMS.
+**Backup** (``backup_horizon_s``, 0.6 s; 0 turns it off). The QP looks one barrier derivative ahead and leaves
+the yaw rate alone, so against a much faster vehicle it sends the follower straight away along the barrier's
+gradient, where it is caught: on F3-2 without limits the leader's start transient (10.3 m/s within 0.08 s)
+ran into follower 1 so in 3 of 10 perturbed starts, although a constant command (full reverse, full sway, full
+turn rate: letting the leader pass beside it) keeps 0.41-0.99 m in each of them. So whenever the filter acts it
+also predicts the clearance its command keeps over the horizon: the follower holding it under the nominal
+velocity loop nu' = K (V_c - nu) (Eq. 17, yaw included) and Eq. 1, every perceived vehicle at its perceived
+velocity and (for the leader under ideal and acoustic sensing) acceleration, Euler steps of 20 ms. If that
+clearance is not above the safety radius, the follower takes instead the command of the largest predicted
+clearance among 27 candidates: surge and sway at the box's lower edge, zero (clipped into the box) or upper
+edge, times the yaw rate at -max, 0 or +max (`backup_command`). It is a gatekeeper in the sense of backup-set
+safety filters (Gurriet et al., "Scalable safety-critical control of robotic systems", 2020; Chen, Jankovic,
+Santillo & Ames, "Backup control barrier functions", 2021), with a fixed finite set of backups instead of one
+backup policy. Where the QP's command is predicted to clear, the result is the QP's, bit for bit.
+
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
-and unfiltered vehicles are covered). The yaw-rate command is left alone (it does not appear at this order).
+and unfiltered vehicles are covered). The QP leaves the yaw-rate command alone (it does not appear at this
+order); only a backup sets it.
 
 Box constraints: the action box, the velocity limits and the **force limits**: with nu' = K (V_c - nu), Eq. 16's
 force m11 (K1 (u_c - u) - g_u) (g the unforced Eq. 2 acceleration) stays within +-F_u iff u_c lies in
@@ -76,8 +92,8 @@ reference the tests check the compiled solve against. When the box and the barri
 the nearest to the nominal command) and flags it (``infeasible``).
 
 When the nominal command satisfies every row, the filter is a no-op: the command is returned unchanged, bit for
-bit. ``info["filter_active"]`` and ``info["filter_correction"]`` (|V_c - V_c,nom| over surge and sway, m/s)
-report the interventions.
+bit. ``info["filter_active"]`` and ``info["filter_correction"]`` (|V_c - V_c,nom| over surge and sway, m/s; a
+backup's yaw-rate change is not in it) report the interventions.
 """
 
 from __future__ import annotations
@@ -117,6 +133,9 @@ class CBFParams:
         a violation of the velocity-level condition revealed by a scan is restored within half a scan period.
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
         docstring): 10 1/s, the velocity loop's K as alpha2_scanner; alpha2_recover = alpha2 gives one rate.
+    backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
+        commands when that is too small (module docstring, "Backup"): 0.6 s, twice the time in which the fastest
+        approach seen (the leader's start transient) closes its distance; 0 turns the backup off.
     """
 
     margin_m: float = 0.3
@@ -125,6 +144,7 @@ class CBFParams:
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 10.0
     alpha2_recover: float = 10.0
+    backup_horizon_s: float = 0.6
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
@@ -133,6 +153,7 @@ class CBFParams:
         V.number(self, "neighbour_accel", lo=0.0, hi=1e3, unit="m/s^2")
         V.number(self, "alpha2_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "alpha2_recover", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
+        V.number(self, "backup_horizon_s", lo=0.0, hi=10.0, unit="s")
 
     @classmethod
     def from_options(cls, value=None) -> CBFParams:
@@ -142,7 +163,8 @@ class CBFParams:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
-        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover"]
+        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
+                   "backup_horizon_s"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -169,6 +191,11 @@ class SafetyRec(NamedTuple):
     a1: float  # alpha1 (1/s)
     k1_rec: float  # alpha1 + alpha2_recover (1/s): k1 where psi_1 = h' + alpha1 h < 0 (ideal, acoustic)
     k0_rec: float  # alpha1 alpha2_recover (1/s^2)
+    K3: float  # Eq. 16 yaw gain (1/s)
+    s_r: float  # yaw action scale (rad/s per unit action)
+    v_r: float  # yaw-rate limit (rad/s; inf = none)
+    horizon: float  # backup_horizon_s (s); 0: no backup
+    r_safe: float  # the safety radius (m): a backup candidate is safe when it keeps more than this
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
@@ -178,7 +205,8 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
                      float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]),
                      params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner,
                      params.alpha1, params.alpha1 + params.alpha2_recover,
-                     params.alpha1 * params.alpha2_recover)  # fmt: skip
+                     params.alpha1 * params.alpha2_recover, gains.K3, float(scale[2]), float(sp[2]),
+                     params.backup_horizon_s, float(safety_radius))  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -329,6 +357,59 @@ def _axis_box(vel, g, s, vmax, fmax, mass, K):
     return lo, hi
 
 
+BACKUP_DT = 0.02  # s: the backup's prediction step
+
+
+@jitable
+def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec):
+    """Least predicted distance to the m perceived vehicles nbr[k] = (d_x, d_y, w_u, w_v, a_x, a_y) (the follower's
+    frame now) over ``rec.horizon`` when the follower holds (u_c, v_c, r_c): the follower under the nominal
+    velocity loop nu' = K (V_c - nu) (Eq. 17) and Eq. 1, every other vehicle at its perceived velocity and
+    acceleration (Euler steps of BACKUP_DT)."""
+    px = py = ph = 0.0
+    uu, vv, rr = u, v, r
+    best = math.inf
+    n_steps = int(rec.horizon / BACKUP_DT + 0.5)
+    for i in range(1, n_steps + 1):
+        c, s = math.cos(ph), math.sin(ph)
+        px += BACKUP_DT * (c * uu - s * vv)
+        py += BACKUP_DT * (s * uu + c * vv)
+        ph += BACKUP_DT * rr
+        uu += BACKUP_DT * rec.K1 * (uc - uu)
+        vv += BACKUP_DT * rec.K2 * (vc - vv)
+        rr += BACKUP_DT * rec.K3 * (rc - rr)
+        tt = i * BACKUP_DT
+        for k in range(m):
+            # the other's displacement relative to the follower's starting frame, minus the follower's own
+            ex = nbr[k, 0] + (nbr[k, 2] + u) * tt + 0.5 * nbr[k, 4] * tt * tt - px
+            ey = nbr[k, 1] + (nbr[k, 3] + v) * tt + 0.5 * nbr[k, 5] * tt * tt - py
+            best = min(best, math.sqrt(ex * ex + ey * ey))
+    return best
+
+
+@jitable
+def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec):
+    """When the QP has no feasible point (module docstring, "Backup"): the QP's point (x0, x1) with the nominal yaw
+    rate if its predicted clearance exceeds the safety radius, else the command of the largest predicted clearance
+    among the box's corners, edge midpoints and centre (surge, sway) times yaw rate -max, 0, +max (27, ties: the
+    first, in that order). Returns (x0, x1, r_c, clearance) in normalised surge/sway units and rad/s."""
+    best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec)
+    if best > rec.r_safe:
+        return x0, x1, rc_nom, best
+    bx0, bx1, brc = x0, x1, rc_nom
+    rmax = min(rec.s_r, rec.v_r)
+    for iu in range(3):
+        cu = lo0 if iu == 0 else (hi0 if iu == 2 else min(max(0.0, lo0), hi0))
+        for iv in range(3):
+            cv = lo1 if iv == 0 else (hi1 if iv == 2 else min(max(0.0, lo1), hi1))
+            for ir in range(3):
+                cr = (ir - 1) * rmax
+                d = _predicted_clearance(cu * rec.s_u, cv * rec.s_v, cr, u, v, r, nbr, m, rec)
+                if d > best:
+                    best, bx0, bx1, brc = d, cu, cv, cr
+    return bx0, bx1, brc, best
+
+
 @inlined
 def _command_box(u, v, r, rec, plant):
     """The box of (u_c, v_c) in normalised units (module docstring, "Box constraints")."""
@@ -355,6 +436,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
         best = np.empty(5)
+        nbr = np.empty((K, 6))  # the rows' vehicles, for the backup
         for b in range(c * B // n_chunks, (c + 1) * B // n_chunks):
             tb = t[b]
             for j in range(n):
@@ -404,6 +486,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     if na <= 0.0:  # on top of each other: no command direction helps
                         continue
                     A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
+                    nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
                 s_phi[b, j] = phi
@@ -415,6 +498,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                 lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
                 x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
                 infeasible[b, j] = not ok
+                if rec.horizon > 0.0:
+                    x0, x1, rc, _ = backup_command(x0, x1, u_in[b, j, 2], u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec)
+                    u_in[b, j, 2] = rc
                 du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
                 u_in[b, j, 0] = x0 * rec.s_u
                 u_in[b, j, 1] = x1 * rec.s_v
@@ -447,4 +533,4 @@ def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec,
 
 
 __all__ = ["SAFETY_FILTERS", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2", "FilterState",
-           "filter_state", "filter_commands"]
+           "filter_state", "filter_commands", "backup_command"]

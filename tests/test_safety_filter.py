@@ -205,6 +205,7 @@ def test_barrier_derivatives_against_finite_differences():
     ({"cbf": {"alpha1": 0.0}}, "alpha1"),
     ({"cbf": {"margin_m": -1.0}}, "margin_m"),
     ({"cbf": {"alpha2_recover": 0.0}}, "alpha2_recover"),
+    ({"cbf": {"backup_horizon_s": -1.0}}, "backup_horizon_s"),
     ({"cbf": {"alpha2_recover": float("nan")}}, "alpha2_recover"),
     ({"cbf": {"gain": 1.0}}, "gain"),
     ({"cbf": 3}, "cbf"),
@@ -216,8 +217,8 @@ def test_bad_filter_options_name_the_field(opts, match):
 
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
-    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha2_recover) == (
-        0.3, 1.0, 2.0, 0.3, 10.0, 10.0)
+    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha2_recover,
+            p.backup_horizon_s) == (0.3, 1.0, 2.0, 0.3, 10.0, 10.0, 0.6)
 
 
 def test_filter_parallel_batch_equals_serial():
@@ -337,10 +338,9 @@ def test_alpha2_recover_brakes_harder_only_once_psi1_is_violated():
 
 def test_the_f3_2_start_transient_can_be_escaped():
     """F3-2 without limits, start perturbed (evaluation seed 4): the leader's start transient (about 10 m/s within
-    0.08 s) runs into follower 1 under the filter, but the cell is not infeasible: the constant command (full
-    reverse, full sway to starboard, full turn rate) keeps it 0.57 m from the leader at every step (a search over
-    1089 constant commands in the box; docs/results/safety.md). The filter's one-step QP moves it straight away
-    along the barrier's gradient instead, where the faster leader catches it."""
+    0.08 s) runs into follower 1 when it holds still or runs ahead, but the constant command (full reverse, full
+    sway to starboard, full turn rate) keeps it 0.57 m from the leader at every step (a search over 1089
+    constant commands in the box; docs/results/safety.md): the cell is not infeasible."""
     from agents.evaluate import episode_scenario, resolve_spec
     from auvform_env.batch import FormationBatch
 
@@ -356,3 +356,49 @@ def test_the_f3_2_start_transient_can_be_escaped():
         dmin = np.minimum(dmin, np.hypot(b.y[:, 0] - b.y[:, 6], b.y[:, 1] - b.y[:, 7]))
     assert dmin[0] < 0.3 and dmin[1] < 0.3  # holding still or running ahead: hit
     assert dmin[2] > 0.5  # reversing beside it while turning: missed
+
+
+@pytest.mark.parametrize("horizon,collides", [(0.0, True), (0.6, False)])
+def test_backup_escapes_the_f3_2_start_transient(horizon, collides):
+    """The same start under the three-input law and the filter: the QP alone (backup off) sends follower 1 straight
+    ahead of the leader and it is hit within 0.3 s; with the backup it takes an escape and the episode goes on."""
+    from agents.evaluate import episode_scenario, make_controller, resolve_spec
+    from auvform_env.parallel_env import parallel_env
+
+    scen = episode_scenario(resolve_spec("F3-2@none"), 4, "none", 0.5)
+    ctrl = make_controller("lyapunov-3in+cbf", EnvConfig(limits="none"))
+    env = parallel_env(scen, limits="none", safety_filter="cbf", n_neighbours=3, cbf={"backup_horizon_s": horizon},
+                       duration=2.0)  # fmt: skip
+    obs, _ = env.reset(seed=4)
+    ctrl.reset(4)
+    agents = list(env.possible_agents)
+    hit = False
+    while env.agents:
+        act = np.asarray(ctrl.act(np.stack([obs[a] for a in agents])), dtype=np.float32)
+        obs, _, _, _, info = env.step({a: act[i] for i, a in enumerate(agents)})
+        hit = hit or any(info[a]["collision"] for a in agents)
+    assert hit == collides
+
+
+def _backup_rec(**cbf):
+    from auvform_env.batch import FormationBatch
+
+    b = FormationBatch(EnvConfig(scenario="F1", limits="none", safety_filter="cbf", cbf=cbf), 1)
+    b.reset(seed=0)
+    return b.safety
+
+
+def test_backup_keeps_a_command_predicted_to_clear_and_replaces_one_predicted_to_hit():
+    """backup_command: a neighbour 3 m ahead at rest, the follower at rest: the QP's point clears and comes back
+    unchanged (yaw rate too); a neighbour 1 m ahead closing at 8 m/s: holding still is predicted to hit, and the
+    command chosen clears by more than the safety radius (a sidestep with a turn)."""
+    from auvform_env.safety import backup_command
+
+    rec = _backup_rec()
+    nbr = np.zeros((3, 6))
+    nbr[0, :2] = (3.0, 0.0)
+    x0, x1, rc, d = backup_command(0.2, -0.1, 0.05, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
+    assert (x0, x1, rc) == (0.2, -0.1, 0.05) and d > 2.9
+    nbr[0, :4] = (1.0, 0.0, -8.0, 0.0)
+    x0, x1, rc, d = backup_command(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
+    assert d > rec.r_safe and x1 != 0.0
