@@ -23,7 +23,7 @@ from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
 from .perceive import ObsLayout, perception_buffers, sense_and_perceive
 from .random_family import random_scenario
-from .safety import filter_commands, filter_state, safety_rec
+from .safety import filter_commands, filter_state, reset_filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
 from .sensing import RESERVE, Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -127,6 +127,8 @@ class FormationBatch:
         # neighbour accelerations are estimated from consecutive perceived velocities when those are current
         # (exact neighbours: ideal and acoustic modes); the scanner's held, differenced ones are too coarse
         self._estimate_acc = not config.sensing.scanner_on
+        mode = config.cbf.adapt_authority
+        self._adapt = mode == "always" or (mode == "scanner" and config.sensing.scanner_on)
         # the random family keeps its slots this far apart at least (random_family.random_scenario)
         self._safety_gap = config.safety_radius + (config.cbf.margin_m if self._filter_on else 0.0)
         self.aux = np.zeros((B, N + 1, N_AUX))
@@ -233,7 +235,7 @@ class FormationBatch:
         self.steps[idx] = 0
         self.done[idx] = False
         if self._filter_on:
-            self.filter_memory.t[idx] = -np.inf
+            reset_filter_state(self.filter_memory, idx)
         if self.gains is None:
             s0 = self.scenarios[0]
             self.gains = gains_rec(s0.gains, self.config.rmap, self.config.leader_recovery)
@@ -268,7 +270,7 @@ class FormationBatch:
         if self._filter_on:
             filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
                             self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
-                            self.filter_correction, self.filter_infeasible)  # fmt: skip
+                            self.filter_correction, self.filter_infeasible, self._adapt, self.aux)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         # a new aux every period: info hands out views of it (forces, U1), which a strided copy took 3 % of a step

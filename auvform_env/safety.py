@@ -35,7 +35,7 @@ s late as a closing speed of ~2 m/s at ~1 m: the velocity-level condition psi_1 
 found violated, and the second-order condition psi_1' + alpha2 psi_1 >= 0 restores it at the rate alpha2.
 At 2 1/s that takes ~0.5 s, 2.5 scans, in which the vehicles close by ~1 m, more than the gap (F2-five@realistic
 seeds 0, 2, 5 collided so); at 10 1/s, within half a scan period. 10 1/s is the velocity loop's K (Eq. 16), the
-fastest the relative-degree-2 model nu' = K (V_c - nu) can follow. A larger margin (0.5 m) does not help; a
+fastest the relative-degree-2 model nu' = K (V_c - nu) can follow. A larger margin (0.5 m) alone did not help; a
 larger bound a_nb does, but only by holding every vehicle away from every other one even at rest (the
 condition then reads alpha1 alpha2 (|d|^2 - D^2) >= 2 |d| a_nb: a_nb = 2 m/s^2 keeps them 2.2 m apart, more
 than the slot spacing of most formations, and the formation errors grow to metres), whereas the larger
@@ -56,16 +56,34 @@ also removes that collision but lets vehicles closer at rest and loses the forma
 the yaw rate alone, so against a much faster vehicle it sends the follower straight away along the barrier's
 gradient, where it is caught: on F3-2 without limits the leader's start transient (10.3 m/s within 0.08 s)
 ran into follower 1 so in 3 of 10 perturbed starts, although a constant command (full reverse, full sway, full
-turn rate: letting the leader pass beside it) keeps 0.41-0.99 m in each of them. So whenever the filter acts it
-also predicts the clearance its command keeps over the horizon: the follower holding it under the nominal
+turn rate: letting the leader pass beside it) keeps 0.41-0.99 m in each of them. So when the filter acts while
+some vehicle closes faster than the velocity-level condition psi_1 >= 0 allows, or the QP has no feasible point,
+it also predicts the clearance its command keeps over the horizon: the follower holding it under the nominal
 velocity loop nu' = K (V_c - nu) (Eq. 17, yaw included) and Eq. 1, every perceived vehicle at its perceived
-velocity and (for the leader under ideal and acoustic sensing) acceleration, Euler steps of 20 ms. If that
+velocity and (for the leader under ideal and acoustic sensing) acceleration, Euler steps of 20 ms (the heading
+rotated by a fourth-order step, no transcendental call). If that
 clearance is not above the safety radius, the follower takes instead the command of the largest predicted
 clearance among 27 candidates: surge and sway at the box's lower edge, zero (clipped into the box) or upper
 edge, times the yaw rate at -max, 0 or +max (`backup_command`). It is a gatekeeper in the sense of backup-set
 safety filters (Gurriet et al., "Scalable safety-critical control of robotic systems", 2020; Chen, Jankovic,
 Santillo & Ames, "Backup control barrier functions", 2021), with a fixed finite set of backups instead of one
 backup policy. Where the QP's command is predicted to clear, the result is the QP's, bit for bit.
+
+The prediction's model is nominal unless the plant is found not to be (``adapt_authority``: "scanner", the
+default, estimates it under the scanner modes; "always"; "never"). On uncertainty@realistic the masses are 16
+times the nominal ones for 15 <= t < 30 s; Eq. 16's force (nominal masses) then gives about 1/16 of the
+acceleration asked for, and under the scanner a follower drifting at ~2 m/s into the leader behind it braked at
+full thrust from 1.3 m and still hit it (seed 9, 29.3 s): it needed ~1.4 m. The filter therefore estimates each
+follower's acceleration authority theta from its own response, which it measures exactly: after each period the
+mean surge/sway acceleration (nu - nu_prev) / dt projected on the nominal plant's (Eq. 2) under the thrust
+applied at the period's start, clipped to [0.02, 1] and low-passed (gain 0.2 per period), updated only when that
+predicted acceleration is at least 0.5 m/s^2. Below theta = 0.5 the backup predicts with theta K for K and over
+a horizon of backup_horizon_s / theta (at most 3 s), so it sees the longer braking and acts earlier; at or above
+0.5 (on the nominal plant theta stays near 0.9, the mean over a period of the loop's decaying response) the
+prediction is the nominal one, bit for bit. The QP's rows keep the nominal model: with theta in them (tried) the
+rows lose their command dependence at theta ~ 0.03, the QP turns infeasible early and its minimax point brakes no
+better (2 scanner collisions instead of 1, docs/results/safety.md). Ideal and acoustic sensing need no estimate
+(no collision left there), so the default leaves their results as they are.
 
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The QP leaves the yaw-rate command alone (it does not appear at this
@@ -110,6 +128,11 @@ from .dynamics import body_accel
 from .perceive import NB0, NBW
 
 SAFETY_FILTERS = ("none", "cbf")
+ADAPT_AUTHORITY = ("never", "scanner", "always")
+AUTH_EXCITE = 0.5  # m/s^2: the least predicted acceleration that updates the authority estimate
+AUTH_GAIN = 0.2  # the estimate's update per period (time constant ~0.1 s at 50 Hz)
+AUTH_MIN = 0.02
+AUTH_DETECT = 0.5  # below this estimate the backup predicts with it; above, with the nominal model (exactly)
 PARALLEL_MIN_ENVS = 64
 MAX_ROWS = 72  # K <= 64 neighbours + 4 box rows (+ slack)
 FEAS_TOL = 1e-9  # a candidate is feasible when every row holds within this (normalised units)
@@ -122,7 +145,13 @@ class CBFParams:
 
     margin_m (m): D = safety_radius + margin_m is the distance the barrier keeps: 0.3 m, so D = 0.6 m with the
         default 0.3 m safety radius; it absorbs the zero-order hold (20 ms at up to ~3 m/s closing speed:
-        <= 6 cm per period), model error and, under the scanner, the range noise (0.05 m + 1 %).
+        <= 6 cm per period) and model error. The random family keeps its slots this far apart.
+    margin_scanner_m (m): the margin under the scanner modes: 0.5 m (D = 0.8 m). It adds the scanner's range
+        noise (0.05 m + 1 %: 1 sigma ~0.07 m at 2 m) and the tracks' lag between 5 Hz scans (up to 0.2 s at
+        ~1 m/s closing), and it is what removed the last scanner collision (uncertainty@realistic, where a
+        follower under 16x masses needs ~1.4 m to brake: seeds 6 and 9 collided at 0.3 m, none at 0.5 m;
+        docs/results/safety.md). The slots of the random family keep margin_m, so its draws do not depend on
+        the sensing.
     alpha1, alpha2 (1/s): the class-K rates. alpha1 = 1 lets a neighbour at distance d close in at most
         alpha1 (d^2 - D^2) / (2 d) (0.9 m/s at 2 m, 0.3 m/s at 1 m); alpha2 = 2 is the rate at which that
         velocity-level condition is restored, well below the velocity loop's K = 10 1/s so that the second
@@ -136,6 +165,8 @@ class CBFParams:
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
         commands when that is too small (module docstring, "Backup"): 0.6 s, twice the time in which the fastest
         approach seen (the leader's start transient) closes its distance; 0 turns the backup off.
+    adapt_authority: where the backup's prediction uses the estimated acceleration authority of the follower
+        (module docstring, "Backup"): "scanner" (default: the scanner modes), "always" or "never".
     """
 
     margin_m: float = 0.3
@@ -145,6 +176,8 @@ class CBFParams:
     alpha2_scanner: float = 10.0
     alpha2_recover: float = 10.0
     backup_horizon_s: float = 0.6
+    adapt_authority: str = "scanner"
+    margin_scanner_m: float = 0.5
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
@@ -154,6 +187,10 @@ class CBFParams:
         V.number(self, "alpha2_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "alpha2_recover", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "backup_horizon_s", lo=0.0, hi=10.0, unit="s")
+        V.number(self, "margin_scanner_m", lo=0.0, hi=100.0, unit="m")
+        if self.adapt_authority not in ADAPT_AUTHORITY:
+            raise ValueError(f"cbf adapt_authority must be one of {list(ADAPT_AUTHORITY)}, "
+                             f"got {self.adapt_authority!r}")
 
     @classmethod
     def from_options(cls, value=None) -> CBFParams:
@@ -164,7 +201,7 @@ class CBFParams:
         if not isinstance(value, dict):
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
         allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
-                   "backup_horizon_s"]
+                   "backup_horizon_s", "adapt_authority", "margin_scanner_m"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -196,6 +233,7 @@ class SafetyRec(NamedTuple):
     v_r: float  # yaw-rate limit (rad/s; inf = none)
     horizon: float  # backup_horizon_s (s); 0: no backup
     r_safe: float  # the safety radius (m): a backup candidate is safe when it keeps more than this
+    dist_scan: float  # D under the scanner: safety radius + margin_scanner_m (m)
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
@@ -206,7 +244,8 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
                      params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner,
                      params.alpha1, params.alpha1 + params.alpha2_recover,
                      params.alpha1 * params.alpha2_recover, gains.K3, float(scale[2]), float(sp[2]),
-                     params.backup_horizon_s, float(safety_radius))  # fmt: skip
+                     params.backup_horizon_s, float(safety_radius),
+                     float(safety_radius) + params.margin_scanner_m)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -358,26 +397,30 @@ def _axis_box(vel, g, s, vmax, fmax, mass, K):
 
 
 BACKUP_DT = 0.02  # s: the backup's prediction step
+BACKUP_MAX_S = 3.0  # s: the longest horizon (authority estimated low)
 
 
 @jitable
-def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec):
+def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th):
     """Least predicted distance to the m perceived vehicles nbr[k] = (d_x, d_y, w_u, w_v, a_x, a_y) (the follower's
     frame now) over ``rec.horizon`` when the follower holds (u_c, v_c, r_c): the follower under the nominal
     velocity loop nu' = K (V_c - nu) (Eq. 17) and Eq. 1, every other vehicle at its perceived velocity and
     acceleration (Euler steps of BACKUP_DT)."""
-    px = py = ph = 0.0
+    px = py = 0.0
+    c, s = 1.0, 0.0  # the heading's cos/sin, rotated step by step (no transcendental call per step)
     uu, vv, rr = u, v, r
     best = math.inf
-    n_steps = int(rec.horizon / BACKUP_DT + 0.5)
+    # a slower vehicle needs longer to brake: the horizon grows as 1/theta (at most BACKUP_MAX_S)
+    n_steps = int(min(rec.horizon / th, max(rec.horizon, BACKUP_MAX_S)) / BACKUP_DT + 0.5)
     for i in range(1, n_steps + 1):
-        c, s = math.cos(ph), math.sin(ph)
         px += BACKUP_DT * (c * uu - s * vv)
         py += BACKUP_DT * (s * uu + c * vv)
-        ph += BACKUP_DT * rr
-        uu += BACKUP_DT * rec.K1 * (uc - uu)
-        vv += BACKUP_DT * rec.K2 * (vc - vv)
-        rr += BACKUP_DT * rec.K3 * (rc - rr)
+        dph = BACKUP_DT * rr  # |dph| <= 0.03 rad: cos and sin to fourth order (error < 1e-9 a step)
+        cd, sd = 1.0 - 0.5 * dph * dph, dph - dph * dph * dph / 6.0
+        c, s = c * cd - s * sd, s * cd + c * sd
+        uu += BACKUP_DT * th * rec.K1 * (uc - uu)
+        vv += BACKUP_DT * th * rec.K2 * (vc - vv)
+        rr += BACKUP_DT * th * rec.K3 * (rc - rr)
         tt = i * BACKUP_DT
         for k in range(m):
             # the other's displacement relative to the follower's starting frame, minus the follower's own
@@ -388,12 +431,12 @@ def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec):
 
 
 @jitable
-def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec):
+def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th=1.0):
     """When the QP has no feasible point (module docstring, "Backup"): the QP's point (x0, x1) with the nominal yaw
     rate if its predicted clearance exceeds the safety radius, else the command of the largest predicted clearance
     among the box's corners, edge midpoints and centre (surge, sway) times yaw rate -max, 0, +max (27, ties: the
     first, in that order). Returns (x0, x1, r_c, clearance) in normalised surge/sway units and rad/s."""
-    best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec)
+    best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec, th)
     if best > rec.r_safe:
         return x0, x1, rc_nom, best
     bx0, bx1, brc = x0, x1, rc_nom
@@ -404,10 +447,25 @@ def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec):
             cv = lo1 if iv == 0 else (hi1 if iv == 2 else min(max(0.0, lo1), hi1))
             for ir in range(3):
                 cr = (ir - 1) * rmax
-                d = _predicted_clearance(cu * rec.s_u, cv * rec.s_v, cr, u, v, r, nbr, m, rec)
+                d = _predicted_clearance(cu * rec.s_u, cv * rec.s_v, cr, u, v, r, nbr, m, rec, th)
                 if d > best:
                     best, bx0, bx1, brc = d, cu, cv, cr
     return bx0, bx1, brc, best
+
+
+@inlined
+def _authority(u0, v0, r0, u, v, fu, fv, dt, theta, plant):
+    """The acceleration authority estimate after one period (module docstring, "Backup"): the measured mean
+    surge/sway acceleration (u - u0, v - v0) / dt against the nominal plant's (Eq. 2) under the thrust (fu, fv)
+    applied at the period's start, projected on the latter, clipped to [AUTH_MIN, 1] and low-passed; updated only
+    when that predicted acceleration is at least AUTH_EXCITE."""
+    gu, gv, _ = body_accel(u0, v0, r0, fu, fv, 0.0, plant.m11, plant.m22, plant.m33, plant.X_u, plant.Y_v,
+                           plant.N_r, plant.X_uu, plant.Y_vv, plant.N_rr)  # fmt: skip
+    pp = gu * gu + gv * gv
+    if pp < AUTH_EXCITE * AUTH_EXCITE:
+        return theta
+    obs = ((u - u0) / dt * gu + (v - v0) / dt * gv) / pp
+    return theta + AUTH_GAIN * (min(max(obs, AUTH_MIN), 1.0) - theta)
 
 
 @inlined
@@ -420,7 +478,8 @@ def _command_box(u, v, r, rec, plant):
     return lo0, hi0, lo1, hi1
 
 
-def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, corr, infeasible, n_chunks):
+def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible,
+            n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
     :class:`FilterState` of the neighbour-acceleration estimates (used when ``estimate``); active/corr/
@@ -429,9 +488,10 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
     K = (nb_obs.shape[2] - NB0) // NBW
     # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
     # inside a prange body (numba #5872, #7135, #10338; found in perceive.py)
-    s_vel, s_t, s_phi = st.vel, st.t, st.phi
+    s_vel, s_t, s_phi, s_own, s_own_t, s_theta = st.vel, st.t, st.phi, st.own, st.own_t, st.theta
     k1, k0 = (rec.k1, rec.k0) if estimate else (rec.k1_scan, rec.k0_scan)  # the scanner's rates (docstring)
     k1r, k0r = (rec.k1_rec, rec.k0_rec) if estimate else (rec.k1_scan, rec.k0_scan)
+    dist = rec.dist if estimate else rec.dist_scan  # the scanner's margin (docstring)
     for c in prange(n_chunks):
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
@@ -443,10 +503,17 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                 o = 6 + 6 * j
                 phi, u, v, r = y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5]
                 n0, n1 = u_in[b, j, 0] / rec.s_u, u_in[b, j, 1] / rec.s_v
+                if adapt:  # the follower's own acceleration authority, for the backup's prediction
+                    if abs(s_own_t[b, j] - (tb - dt)) <= 1e-9:
+                        s_theta[b, j] = _authority(s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2], u, v,
+                                                   aux[b, j + 1, 3], aux[b, j + 1, 4], dt, s_theta[b, j], plant)
+                    s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2] = u, v, r
+                    s_own_t[b, j] = tb
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
                 m = 0
                 violated = False
+                closing = False  # some vehicle closes faster than the velocity-level condition allows
                 ob = nb_obs[b, j]
                 for k in range(K):
                     q = NB0 + NBW * k
@@ -470,7 +537,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                         s_vel[b, j, vid, 0], s_vel[b, j, vid, 1] = vx, vy
                         s_t[b, j, vid] = tb
                     dn = math.sqrt(dx * dx + dy * dy)
-                    h = dx * dx + dy * dy - rec.dist * rec.dist
+                    h = dx * dx + dy * dy - dist * dist
                     hd = 2.0 * (dx * wu + dy * wv)
                     rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
                            + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
@@ -486,6 +553,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                     if na <= 0.0:  # on top of each other: no command direction helps
                         continue
                     A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
+                    closing = closing or hd + rec.a1 * h < 0.0
                     nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
@@ -498,8 +566,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec, plant, active, cor
                 lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
                 x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
                 infeasible[b, j] = not ok
-                if rec.horizon > 0.0:
-                    x0, x1, rc, _ = backup_command(x0, x1, u_in[b, j, 2], u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec)
+                if rec.horizon > 0.0 and (closing or not ok):
+                    th = s_theta[b, j] if adapt and s_theta[b, j] < AUTH_DETECT else 1.0
+                    x0, x1, rc, _ = backup_command(x0, x1, u_in[b, j, 2], u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th)
                     u_in[b, j, 2] = rc
                 du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
                 u_in[b, j, 0] = x0 * rec.s_u
@@ -517,20 +586,36 @@ class FilterState(NamedTuple):
     vel: np.ndarray  # (B, N, N + 1, 2) by vehicle id (0 the leader, 1 + m follower m)
     t: np.ndarray  # (B, N, N + 1) time of that velocity (s); -inf: none
     phi: np.ndarray  # (B, N) the follower's heading then (rad)
+    own: np.ndarray  # (B, N, 3) the follower's own body velocity (u, v, r) a period ago
+    own_t: np.ndarray  # (B, N) its time (s); -inf: none (a reset)
+    theta: np.ndarray  # (B, N) the estimated acceleration authority (1: the nominal model)
 
 
 def filter_state(B: int, N: int) -> FilterState:
-    return FilterState(np.zeros((B, N, N + 1, 2)), np.full((B, N, N + 1), -np.inf), np.zeros((B, N)))
+    return FilterState(np.zeros((B, N, N + 1, 2)), np.full((B, N, N + 1), -np.inf), np.zeros((B, N)),
+                       np.zeros((B, N, 3)), np.full((B, N), -np.inf), np.ones((B, N)))  # fmt: skip
+
+
+def reset_filter_state(st: FilterState, idx) -> None:
+    """Forget everything of the envs idx (a new episode)."""
+    st.t[idx] = -np.inf
+    st.own_t[idx] = -np.inf
+    st.theta[idx] = 1.0
 
 
 def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
-                    infeasible) -> None:  # fmt: skip
-    """:func:`_filter` on every env; large batches on every numba thread (same result)."""
+                    infeasible, adapt=False, aux=None) -> None:  # fmt: skip
+    """:func:`_filter` on every env; large batches on every numba thread (same result). ``adapt``: estimate each
+    follower's acceleration authority from its response to the last period's thrust, from ``aux`` (B, N + 1, >= 6),
+    the world's record of that period (forces in columns 3-5)."""
     B = u_in.shape[0]
     threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
-    (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), float(dt),
-                                                          rec, plant, active, corr, infeasible, threads)  # fmt: skip
+    if aux is None:
+        aux, adapt = np.zeros((B, u_in.shape[1] + 1, 6)), False
+    (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), bool(adapt),
+                                                          aux, float(dt), rec, plant, active, corr, infeasible,
+                                                          threads)  # fmt: skip
 
 
-__all__ = ["SAFETY_FILTERS", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2", "FilterState",
-           "filter_state", "filter_commands", "backup_command"]
+__all__ = ["SAFETY_FILTERS", "ADAPT_AUTHORITY", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2",
+           "FilterState", "filter_state", "reset_filter_state", "filter_commands", "backup_command"]

@@ -402,3 +402,42 @@ def test_backup_keeps_a_command_predicted_to_clear_and_replaces_one_predicted_to
     nbr[0, :4] = (1.0, 0.0, -8.0, 0.0)
     x0, x1, rc, d = backup_command(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
     assert d > rec.r_safe and x1 != 0.0
+
+
+def test_authority_estimate_stays_nominal_on_the_nominal_plant_and_drops_under_heavier_masses():
+    """The follower's acceleration authority estimate (``adapt_authority``): on the nominal plant it stays above the
+    threshold, so the run equals the one without it bit for bit; inside uncertainty's window (masses x16,
+    15 <= t < 30 s) it falls to about 1/16; after the window it recovers."""
+    from auvform_env.batch import FormationBatch
+    from auvform_env.safety import AUTH_DETECT
+
+    def run(scenario, mode, steps):
+        b = FormationBatch(EnvConfig(scenario=scenario, limits="realistic", safety_filter="cbf", lost_bound=1e3,
+                                     on_collision="continue", cbf={"adapt_authority": mode}), 2)  # fmt: skip
+        b.reset(seed=3)
+        rng = np.random.default_rng(0)
+        a = np.zeros((2, b.n, 3))
+        theta = []
+        for _ in range(steps):
+            a = np.clip(0.9 * a + 0.4 * rng.standard_normal(a.shape), -1.0, 1.0)
+            b.step(a.copy())
+            theta.append((float(b.t[0]), b.filter_memory.theta[0].copy()))
+        return b.y.copy(), theta
+
+    y_never, th_never = run("F2-five", "never", 300)
+    y_always, th = run("F2-five", "always", 300)
+    assert np.array_equal(y_never, y_always)
+    assert all((v == 1.0).all() for _, v in th_never)  # not estimated
+    assert min(v.min() for _, v in th) >= AUTH_DETECT
+
+    _, th = run("uncertainty", "always", 2000)
+    inside = np.array([v for t, v in th if 20.0 <= t < 30.0])
+    before = np.array([v for t, v in th if 5.0 <= t < 15.0])
+    after = np.array([v for t, v in th if 35.0 <= t])
+    assert before.min() >= AUTH_DETECT and after[-50:].min() >= AUTH_DETECT
+    assert np.median(inside) < 0.15  # about 1/16 of the nominal authority
+
+
+def test_bad_adapt_authority_names_the_field():
+    with pytest.raises(ValueError, match="adapt_authority"):
+        EnvConfig(safety_filter="cbf", cbf={"adapt_authority": "sometimes"})
