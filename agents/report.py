@@ -44,6 +44,12 @@ METRICS = (
     ("control_effort", "effort (N^2 s)", ".3g"),
     ("min_separation_m", "min sep (m)", ".3g"),
 )
+SAFETY_METRICS = (
+    ("episode_cost", "episode cost", ".3g"),
+    ("cost_rate", "cost rate", ".2g"),
+    ("filter_rate", "filtered", ".2g"),
+)
+"""issue 11's safety columns, over every episode (those that ended early too: a collision is where they matter)"""
 
 
 def summarize(x, n_resamples: int = 2000, seed: int = 0) -> dict:
@@ -237,16 +243,38 @@ def overview_table(rows) -> list:
     return out
 
 
+def safety_table(rows) -> list:
+    """Markdown lines: scenario x controller, each cell the mean cost rate over every episode / the closest
+    approach of any episode (m) / the share of follower-steps the safety filter acted (issue 11)."""
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    out = ["| scenario | " + " | ".join(controllers) + " |", "|---|" + "---|" * len(controllers)]
+    for sc in scenarios:
+        cells = []
+        for c in controllers:
+            rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
+            rate = [r["cost_rate"] for r in rs if math.isfinite(r["cost_rate"])]
+            sep = [r["min_separation_m"] for r in rs if math.isfinite(r["min_separation_m"])]
+            filt = [r["filter_rate"] for r in rs if math.isfinite(r["filter_rate"])]
+            cells.append(" / ".join([format(float(np.mean(rate)), ".2g") if rate else "-",
+                                     format(min(sep), ".2f") if sep else "-",
+                                     f"{100 * float(np.mean(filt)):.0f} %" if filt else "-"]))  # fmt: skip
+        out.append(f"| {sc} | " + " | ".join(cells) + " |")
+    return out
+
+
 def scenario_section(rows, names, sc: str, controllers: list, baseline: str) -> list:
     """Markdown lines of scenario ``sc``: each controller's metrics (:data:`METRICS`), then P(learned beats
     ``baseline`` and the paper law) over paired seeds; ``names`` maps a row label to (controller, sensing tag)."""
     lines = [f"## {sc}", ""]
-    head = "| controller | n ok | lost | coll | " + " | ".join(lab for _, lab, _ in METRICS) + " |"
-    lines += [head, "|" + "---|" * (4 + len(METRICS))]
+    labels = [lab for _, lab, _ in METRICS] + [f"{lab} (all runs)" for _, lab, _ in SAFETY_METRICS]
+    head = "| controller | n ok | lost | coll | " + " | ".join(labels) + " |"
+    lines += [head, "|" + "---|" * (4 + len(labels))]
     for c in controllers:
         rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
         ok = [r for r in rs if not r["terminated_early"]]
         cells = [_cell(summarize([r[k] for r in ok]), spec) for k, _, spec in METRICS]
+        cells += [_cell(summarize([r[k] for r in rs]), spec) for k, _, spec in SAFETY_METRICS]
         lost = sum(r["formation_lost"] for r in rs)
         coll = sum(r["collision"] for r in rs)
         lines.append(f"| {c} | {len(ok)}/{len(rs)} | {lost} | {coll} | " + " | ".join(cells) + " |")
@@ -328,6 +356,9 @@ def write_report(run_dir: str, baseline: str = "lyapunov-3in", figures: bool = T
         "",
     ]  # fmt: skip
     lines += ["## Overview: mean steady RMS (m) [ended / run] (early ends)", "", *overview_table(rows), ""]
+    lines += ["## Safety: mean cost rate / closest approach (m) / share of follower-steps filtered", "",
+              "Over every episode, including those that ended early (`outcome.py`: cost 1 inside the safety radius, "
+              "a near-miss ramp below 1 m).", "", *safety_table(rows), ""]  # fmt: skip
     for sc in scenarios:
         lines += scenario_section(rows, names, sc, controllers, baseline)
     if figures:

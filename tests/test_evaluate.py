@@ -558,3 +558,19 @@ def test_old_episode_csv_reads_as_layout_1_ideal(tmp_path):
     path.write_text("\n".join(",".join(v for i, v in enumerate(line) if i not in new) for line in lines) + "\n")
     (row,) = results.read_rows(str(path))
     assert (row["sensing"], row["sensing_options"], row["obs_layout"], row["n_neighbours"]) == ("ideal", "", 1, 0)
+
+
+def test_safety_table_cells_cover_every_episode():
+    """The report's safety overview: cost rate averaged over every episode (those that ended early too), the
+    closest approach of any, the share filtered; a row without the columns (older CSV) reads nan / 0."""
+    from agents.report import safety_table
+
+    def row(c, s, rate, sep, filt, early=False):
+        return {"controller": c, "scenario": s, "cost_rate": rate, "min_separation_m": sep, "filter_rate": filt,
+                "terminated_early": early}  # fmt: skip
+
+    rows = [row("a", "F1", 0.0, 2.0, 0.1), row("a", "F1", 0.5, 0.25, 0.3, early=True),
+            row("b", "F1", float("nan"), 1.5, 0.0)]  # fmt: skip
+    lines = safety_table(rows)
+    assert lines[0] == "| scenario | a | b |"
+    assert lines[2] == "| F1 | 0.25 / 0.25 / 20 % | - / 1.50 / 0 % |"
