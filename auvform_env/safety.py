@@ -58,10 +58,10 @@ gradient, where it is caught: on F3-2 without limits the leader's start transien
 ran into follower 1 so in 3 of 10 perturbed starts, although a constant command (full reverse, full sway, full
 turn rate: letting the leader pass beside it) keeps 0.41-0.99 m in each of them. So when the filter acts while
 some vehicle closes faster than the velocity-level condition psi_1 >= 0 allows, or the QP has no feasible point,
-it also predicts the clearance its command keeps over the horizon: the follower holding it under the nominal
-velocity loop nu' = K (V_c - nu) (Eq. 17, yaw included) and Eq. 1, every perceived vehicle at its perceived
-velocity and (for the leader under ideal and acoustic sensing) acceleration, Euler steps of 20 ms (the heading
-rotated by a fourth-order step, no transcendental call). If that
+or the follower's authority is estimated low (below), it also predicts the clearance its command keeps over the
+horizon: the follower holding it under the nominal velocity loop nu' = K (V_c - nu) (Eq. 17, yaw included) and
+Eq. 1, every perceived vehicle at its perceived velocity and (for the leader under ideal and acoustic sensing)
+acceleration, Euler steps of 20 ms (the heading rotated by a fourth-order step, no transcendental call). If that
 clearance is not above the safety radius, the follower takes instead the command of the largest predicted
 clearance among 27 candidates: surge and sway at the box's lower edge, zero (clipped into the box) or upper
 edge, times the yaw rate at -max, 0 or +max (`backup_command`). It is a gatekeeper in the sense of backup-set
@@ -566,8 +566,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
                 x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
                 infeasible[b, j] = not ok
-                if rec.horizon > 0.0 and (closing or not ok):
-                    th = s_theta[b, j] if adapt and s_theta[b, j] < AUTH_DETECT else 1.0
+                th = s_theta[b, j] if adapt and s_theta[b, j] < AUTH_DETECT else 1.0
+                # a follower of low authority brakes late whatever psi_1 says: then every acting period is checked
+                if rec.horizon > 0.0 and (closing or not ok or th < 1.0):
                     x0, x1, rc, _ = backup_command(x0, x1, u_in[b, j, 2], u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th)
                     u_in[b, j, 2] = rc
                 du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
