@@ -308,7 +308,8 @@ def _head_on_rows(psi1_negative):
                                              followers0=((-3.0, 0.0, 0.0, 0.0, 0.0, 0.0),),
                                              leader0=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
         b = FormationBatch(EnvConfig(scenario=sc, limits="none", safety_filter="cbf",
-                                     cbf={"alpha2_recover": rec, "neighbour_accel": 0.0}), 1)  # fmt: skip
+                                     cbf={"alpha2_recover": rec, "neighbour_accel": 0.0, "backup_horizon_s": 0.0}),
+                           1)  # fmt: skip (the QP's rate alone: no backup)
         b.reset(seed=0)
         # the follower already closes at 2 m/s from 1.2 m (psi_1 = h' + h = -4.8 + 0.72 < 0) or at 0.2 m/s
         # from 2 m (psi_1 > 0); the leader is put back at rest at the origin each time
@@ -398,7 +399,7 @@ def test_backup_keeps_a_command_predicted_to_clear_and_replaces_one_predicted_to
     nbr = np.zeros((3, 6))
     nbr[0, :2] = (3.0, 0.0)
     x0, x1, rc, d = backup_command(0.2, -0.1, 0.05, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
-    assert (x0, x1, rc) == (0.2, -0.1, 0.05) and d > 2.9
+    assert (x0, x1, rc) == (0.2, -0.1, 0.05) and 2.5 < d < 3.0  # it drives 0.7 m/s towards it meanwhile
     nbr[0, :4] = (1.0, 0.0, -8.0, 0.0)
     x0, x1, rc, d = backup_command(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
     assert d > rec.r_safe and x1 != 0.0
