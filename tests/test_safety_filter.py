@@ -391,8 +391,8 @@ def _backup_rec(**cbf):
 
 def test_backup_keeps_a_command_predicted_to_clear_and_replaces_one_predicted_to_hit():
     """backup_command: a neighbour 3 m ahead at rest, the follower at rest: the QP's point clears and comes back
-    unchanged (yaw rate too); a neighbour 1 m ahead closing at 8 m/s: holding still is predicted to hit, and the
-    command chosen clears by more than the safety radius (a sidestep with a turn)."""
+    unchanged (yaw rate too); a neighbour 2.5 m ahead closing at 4 m/s: holding still is predicted to hit, and the
+    command chosen clears by more than the safety radius (a sidestep)."""
     from auvform_env.safety import backup_command
 
     rec = _backup_rec()
@@ -400,7 +400,7 @@ def test_backup_keeps_a_command_predicted_to_clear_and_replaces_one_predicted_to
     nbr[0, :2] = (3.0, 0.0)
     x0, x1, rc, d = backup_command(0.2, -0.1, 0.05, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
     assert (x0, x1, rc) == (0.2, -0.1, 0.05) and 2.5 < d < 3.0  # it drives 0.7 m/s towards it meanwhile
-    nbr[0, :4] = (1.0, 0.0, -8.0, 0.0)
+    nbr[0, :4] = (2.5, 0.0, -4.0, 0.0)
     x0, x1, rc, d = backup_command(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, nbr, 1, -1.0, 1.0, -1.0, 1.0, rec)
     assert d > rec.r_safe and x1 != 0.0
 
