@@ -223,44 +223,44 @@ def setting_lines(rows) -> list:
     return lines
 
 
-def overview_table(rows) -> list:
-    """Markdown lines: scenario x controller, each cell the mean steady RMS (m) over the episodes that ran to
-    the end, ``[ended / run]`` and the early ends (c: collisions, l: formation lost, n: numerical)."""
+def grid_table(rows, cell) -> list:
+    """Markdown lines of a scenario x controller table whose cells are ``cell(episodes of that pair)``."""
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     out = ["| scenario | " + " | ".join(controllers) + " |", "|---|" + "---|" * len(controllers)]
     for sc in scenarios:
-        cells = []
-        for c in controllers:
-            rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
-            ok = [r["steady_rms_m"] for r in rs if not r["terminated_early"] and math.isfinite(r["steady_rms_m"])]
-            ends = "".join(f"{n}{k}" for k, n in (("c", sum(r["collision"] for r in rs)),
-                                                  ("l", sum(r["formation_lost"] for r in rs)),
-                                                  ("n", sum(r["numerical_error"] for r in rs))) if n)  # fmt: skip
-            mean = format(float(np.mean(ok)), ".3g") if ok else "-"
-            cells.append(f"{mean} [{len(ok)}/{len(rs)}]" + (f" ({ends})" if ends else ""))
+        cells = [cell([r for r in rows if r["scenario"] == sc and r["controller"] == c]) for c in controllers]
         out.append(f"| {sc} | " + " | ".join(cells) + " |")
     return out
+
+
+def _rms_cell(rs) -> str:
+    ok = [r["steady_rms_m"] for r in rs if not r["terminated_early"] and math.isfinite(r["steady_rms_m"])]
+    ends = "".join(f"{n}{k}" for k, n in (("c", sum(r["collision"] for r in rs)),
+                                          ("l", sum(r["formation_lost"] for r in rs)),
+                                          ("n", sum(r["numerical_error"] for r in rs))) if n)  # fmt: skip
+    mean = format(float(np.mean(ok)), ".3g") if ok else "-"
+    return f"{mean} [{len(ok)}/{len(rs)}]" + (f" ({ends})" if ends else "")
+
+
+def _safety_cell(rs) -> str:
+    rate = [r["cost_rate"] for r in rs if math.isfinite(r["cost_rate"])]
+    sep = [r["min_separation_m"] for r in rs if math.isfinite(r["min_separation_m"])]
+    filt = [r["filter_rate"] for r in rs if math.isfinite(r["filter_rate"])]
+    return " / ".join([format(float(np.mean(rate)), ".2g") if rate else "-", format(min(sep), ".2f") if sep else "-",
+                       f"{100 * float(np.mean(filt)):.0f} %" if filt else "-"])  # fmt: skip
+
+
+def overview_table(rows) -> list:
+    """Markdown lines: scenario x controller, each cell the mean steady RMS (m) over the episodes that ran to
+    the end, ``[ended / run]`` and the early ends (c: collisions, l: formation lost, n: numerical)."""
+    return grid_table(rows, _rms_cell)
 
 
 def safety_table(rows) -> list:
     """Markdown lines: scenario x controller, each cell the mean cost rate over every episode / the closest
     approach of any episode (m) / the share of follower-steps the safety filter acted (issue 11)."""
-    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    out = ["| scenario | " + " | ".join(controllers) + " |", "|---|" + "---|" * len(controllers)]
-    for sc in scenarios:
-        cells = []
-        for c in controllers:
-            rs = [r for r in rows if r["scenario"] == sc and r["controller"] == c]
-            rate = [r["cost_rate"] for r in rs if math.isfinite(r["cost_rate"])]
-            sep = [r["min_separation_m"] for r in rs if math.isfinite(r["min_separation_m"])]
-            filt = [r["filter_rate"] for r in rs if math.isfinite(r["filter_rate"])]
-            cells.append(" / ".join([format(float(np.mean(rate)), ".2g") if rate else "-",
-                                     format(min(sep), ".2f") if sep else "-",
-                                     f"{100 * float(np.mean(filt)):.0f} %" if filt else "-"]))  # fmt: skip
-        out.append(f"| {sc} | " + " | ".join(cells) + " |")
-    return out
+    return grid_table(rows, _safety_cell)
 
 
 def scenario_section(rows, names, sc: str, controllers: list, baseline: str) -> list:
