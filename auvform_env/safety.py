@@ -61,7 +61,7 @@ some vehicle closes faster than the velocity-level condition psi_1 >= 0 allows, 
 or the follower's authority is estimated low (below), it also predicts the clearance its command keeps over the
 horizon: the follower holding it under the nominal velocity loop nu' = K (V_c - nu) (Eq. 17, yaw included) and
 Eq. 1, every perceived vehicle at its perceived velocity and (for the leader under ideal and acoustic sensing)
-acceleration, Euler steps of 20 ms (the heading rotated by a fourth-order step, no transcendental call). If that
+acceleration, Euler steps of 20 ms (the heading rotated by a Taylor step, no transcendental call). If that
 clearance is not above the safety radius, the follower takes instead the command of the largest predicted
 clearance among 27 candidates: surge and sway at the box's lower edge, zero (clipped into the box) or upper
 edge, times the yaw rate at -max, 0 or +max (`backup_command`). It is a gatekeeper in the sense of backup-set
@@ -415,7 +415,7 @@ def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th):
     for i in range(1, n_steps + 1):
         px += BACKUP_DT * (c * uu - s * vv)
         py += BACKUP_DT * (s * uu + c * vv)
-        dph = BACKUP_DT * rr  # |dph| <= 0.03 rad: cos and sin to fourth order (error < 1e-9 a step)
+        dph = BACKUP_DT * rr  # cos to 2nd, sin to 3rd order: below 4e-8 a step while |r| <= 1.5 rad/s
         cd, sd = 1.0 - 0.5 * dph * dph, dph - dph * dph * dph / 6.0
         c, s = c * cd - s * sd, s * cd + c * sd
         uu += BACKUP_DT * th * rec.K1 * (uc - uu)
@@ -432,10 +432,11 @@ def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th):
 
 @jitable
 def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th=1.0):
-    """When the QP has no feasible point (module docstring, "Backup"): the QP's point (x0, x1) with the nominal yaw
-    rate if its predicted clearance exceeds the safety radius, else the command of the largest predicted clearance
-    among the box's corners, edge midpoints and centre (surge, sway) times yaw rate -max, 0, +max (27, ties: the
-    first, in that order). Returns (x0, x1, r_c, clearance) in normalised surge/sway units and rad/s."""
+    """The backup (module docstring, "Backup"), predicting with authority ``th``: the QP's point (x0, x1) with the
+    nominal yaw rate if its predicted clearance exceeds the safety radius, else the command of the largest
+    predicted clearance among the box's corners, edge midpoints and centre (surge, sway) times yaw rate -max, 0,
+    +max (27; ties: the QP's point, then the first in that order). Returns (x0, x1, r_c, clearance) in normalised
+    surge/sway units and rad/s."""
     best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec, th)
     if best > rec.r_safe:
         return x0, x1, rc_nom, best
