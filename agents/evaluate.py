@@ -505,6 +505,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     if any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct integers >= 0, got {seeds}")
     specs_ = resolve_specs(scenarios, limits)
+    ver = versions()  # the code that runs: taken before the episodes, not after (a commit during a run)
     cfg = EnvConfig(limits=limits, action_mode=action_mode, sensing=sensing, n_neighbours=n_neighbours,
                     obs_layout=obs_layout)  # fmt: skip
     spec = cfg.sensing
@@ -545,7 +546,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                 "limits": limits, "action_mode": action_mode, "init_noise": init_noise, "duration": duration,
                 **_sensing_meta(spec), "n_neighbours": cfg.n_neighbours, "obs_layout": cfg.obs_layout,
                 "controller_layouts": {k: v[0].describe() for k, v in env_of.items()},
-                "versions": versions(), "policies": _policy_meta(brains, spec), "controller_specs": specs,
+                "versions": ver, "policies": _policy_meta(brains, spec), "controller_specs": specs,
                 "policy_dir": policy_dir, "episode_files": "episodes/{controller}__{scenario}__s{seed}.npz",
                 }  # fmt: skip
         with open(os.path.join(out_dir, "eval_meta.json"), "w") as fh:
