@@ -479,6 +479,57 @@ def _command_box(u, v, r, rec, plant):
     return lo0, hi0, lo1, hi1
 
 
+@inlined
+def _track_authority(s_own, s_own_t, s_theta, b, j, u, v, r, aux, tb, dt, plant):
+    """Update follower j's authority estimate (:func:`_authority`) from its velocity a period ago and the thrust
+    the world applied then (``aux`` columns 3-4), and remember its velocity now."""
+    if abs(s_own_t[b, j] - (tb - dt)) <= 1e-9:
+        s_theta[b, j] = _authority(s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2], u, v, aux[b, j + 1, 3],
+                                   aux[b, j + 1, 4], dt, s_theta[b, j], plant)  # fmt: skip
+    s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2] = u, v, r
+    s_own_t[b, j] = tb
+
+
+@inlined
+def _leader_accel(s_vel, s_t, b, j, vid, vx, vy, cr, sr, tb, dt):
+    """The leader's acceleration in follower j's frame, from its earth-frame velocity (vx, vy) now (in that frame)
+    and a period ago (rotated by the follower's turn since, (cos, sin) = (cr, sr)), clipped to ACCEL_CLIP; 0 when
+    there is no velocity of a period ago. Remembers (vx, vy). Not the other followers': they filter too, and
+    estimating each other's filtered motion closes a one-step loop between neighbours that oscillates (measured on
+    F2-2: corrections of 2-4 m/s)."""
+    ax = ay = 0.0
+    if abs(s_t[b, j, vid] - (tb - dt)) <= 1e-9:
+        px, py = s_vel[b, j, vid, 0], s_vel[b, j, vid, 1]  # in the frame of then
+        ax = (vx - (cr * px + sr * py)) / dt
+        ay = (vy - (-sr * px + cr * py)) / dt
+        an = math.sqrt(ax * ax + ay * ay)
+        if an > ACCEL_CLIP:
+            ax, ay = ax * ACCEL_CLIP / an, ay * ACCEL_CLIP / an
+    s_vel[b, j, vid, 0], s_vel[b, j, vid, 1] = vx, vy
+    s_t[b, j, vid] = tb
+    return ax, ay
+
+
+@inlined
+def _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r):
+    """One row a . (u_c, v_c) <= rhs of the relative-degree-2 condition (module docstring) for a vehicle at d =
+    (dx, dy) with relative velocity w = (wu, wv) and acceleration (ax, ay), all in the follower's frame; returns
+    (a_0, a_1, rhs, psi_1). The class-K rate of psi_1 = h' + alpha1 h is alpha2 (k1, k0) while psi_1 >= 0 and
+    alpha2_recover (k1r, k0r) once it is violated (an extended class-K function need not be odd)."""
+    dn = math.sqrt(dx * dx + dy * dy)
+    h = dx * dx + dy * dy - dist * dist
+    hd = 2.0 * (dx * wu + dy * wv)
+    rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
+           + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
+           - 2.0 * dn * rec.a_nb)  # fmt: skip
+    psi1 = hd + rec.a1 * h
+    if psi1 >= 0.0:
+        rhs = rhs + k1 * hd + k0 * h  # the sum in the order of the one-rate build
+    else:
+        rhs = rhs + k1r * hd + k0r * h
+    return 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v, rhs, psi1
+
+
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible,
             n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
@@ -505,11 +556,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 phi, u, v, r = y[b, o + 2], y[b, o + 3], y[b, o + 4], y[b, o + 5]
                 n0, n1 = u_in[b, j, 0] / rec.s_u, u_in[b, j, 1] / rec.s_v
                 if adapt:  # the follower's own acceleration authority, for the backup's prediction
-                    if abs(s_own_t[b, j] - (tb - dt)) <= 1e-9:
-                        s_theta[b, j] = _authority(s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2], u, v,
-                                                   aux[b, j + 1, 3], aux[b, j + 1, 4], dt, s_theta[b, j], plant)
-                    s_own[b, j, 0], s_own[b, j, 1], s_own[b, j, 2] = u, v, r
-                    s_own_t[b, j] = tb
+                    _track_authority(s_own, s_own_t, s_theta, b, j, u, v, r, aux, tb, dt, plant)
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
                 m = 0
@@ -527,34 +574,13 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     ax = ay = 0.0
                     vid = nb_id[b, j, k]
                     if estimate and vid == 0:
-                        vx, vy = wu + u, wv + v  # its earth-frame velocity, in the follower's frame now
-                        if abs(s_t[b, j, vid] - (tb - dt)) <= 1e-9:
-                            px, py = s_vel[b, j, vid, 0], s_vel[b, j, vid, 1]  # in the frame of then
-                            ax = (vx - (cr * px + sr * py)) / dt
-                            ay = (vy - (-sr * px + cr * py)) / dt
-                            an = math.sqrt(ax * ax + ay * ay)
-                            if an > ACCEL_CLIP:
-                                ax, ay = ax * ACCEL_CLIP / an, ay * ACCEL_CLIP / an
-                        s_vel[b, j, vid, 0], s_vel[b, j, vid, 1] = vx, vy
-                        s_t[b, j, vid] = tb
-                    dn = math.sqrt(dx * dx + dy * dy)
-                    h = dx * dx + dy * dy - dist * dist
-                    hd = 2.0 * (dx * wu + dy * wv)
-                    rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
-                           + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
-                           - 2.0 * dn * rec.a_nb)  # fmt: skip
-                    # the class-K rate of psi_1 = h' + alpha1 h: alpha2 while psi_1 >= 0, alpha2_recover once it is
-                    # violated (an extended class-K function need not be odd; continuous at psi_1 = 0)
-                    if hd + rec.a1 * h >= 0.0:
-                        rhs = rhs + k1 * hd + k0 * h  # the sum in the order of the one-rate build
-                    else:
-                        rhs = rhs + k1r * hd + k0r * h
-                    a0, a1 = 2.0 * rec.K1 * dx * rec.s_u, 2.0 * rec.K2 * dy * rec.s_v
+                        ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
+                    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
                     na = math.sqrt(a0 * a0 + a1 * a1)
                     if na <= 0.0:  # on top of each other: no command direction helps
                         continue
                     A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
-                    closing = closing or hd + rec.a1 * h < 0.0
+                    closing = closing or psi1 < 0.0
                     nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
