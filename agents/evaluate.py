@@ -87,12 +87,23 @@ def config_for_layout(config, layout):
     return dataclasses.replace(config, obs_layout=layout.version, n_neighbours=layout.n_neighbours)
 
 
-def load_policy(path: str, config, name: str | None = None):
+POLICY_INPUTS = ("estimated", "raw")
+
+
+def load_policy(path: str, config, name: str | None = None, policy_input: str = "estimated"):
     """A policy file in an env of its own layout: ``config`` (the evaluation's) with the file's layout; a policy
-    trained under another sensing than ``config``'s is allowed (the robustness test; rows record it)."""
+    trained under another sensing than ``config``'s is allowed (the robustness test; rows record it).
+
+    ``policy_input``: how a policy trained under ideal sensing reads an evaluation under sensing: "estimated"
+    (default) through the three-input law's leader estimator, in a layout-2 env
+    (:meth:`~agents.policy.NumpyPolicy.estimating`), or "raw", the sensed values as they are."""
     from .policy import NumpyPolicy
 
+    if policy_input not in POLICY_INPUTS:
+        raise ValueError(f"policy_input must be one of {', '.join(POLICY_INPUTS)}, got {policy_input!r}")
     pol = NumpyPolicy.load(path, name=name)
+    if policy_input == "estimated" and pol.sensing.mode == "ideal" and config.sensing.mode != "ideal":
+        return pol.estimating(config)
     cfg = config_for_layout(config, pol.layout)
     pol.check_compatible(cfg, allow_sensing_mismatch=True)
     return pol.bind(cfg)
@@ -121,12 +132,12 @@ class Filtered:
         return self.brain.act(obs)
 
 
-def make_controller(name: str, config, policy_dir: str | None = None):
+def make_controller(name: str, config, policy_dir: str | None = None, policy_input: str = "estimated"):
     """A follower brain by name: 'lyapunov' (paper law), 'lyapunov-3in', 'ppo', 'ppo-f1' (agents/recipes/ppo_f1.sh),
     'residual', 'residual-safe' or 'NAME=FILE.npz'.
 
     ``config``: the evaluation's EnvConfig (limits, action mode, sensing, layout); the Lyapunov brains get it
-    as it is, a policy file its own layout (:func:`load_policy`).
+    as it is, a policy file its own layout and ``policy_input`` (:func:`load_policy`).
     """
     from baselines.brains import LyapunovFollower
 
@@ -135,10 +146,10 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         base = label[: -len(FILTER_SUFFIX)] + name[len(label) :]
         if config.action_mode != "velocity":
             raise ValueError(f"controller {name!r}: the CBF filter needs action_mode='velocity'")
-        return Filtered(make_controller(base, config, policy_dir), label)
+        return Filtered(make_controller(base, config, policy_dir, policy_input), label)
     if "=" in name:
         label, path = name.split("=", 1)
-        return load_policy(path, config, name=label)
+        return load_policy(path, config, name=label, policy_input=policy_input)
     if name == "lyapunov":
         return LyapunovFollower("paper", config=config)
     if name == "lyapunov-3in":
@@ -147,7 +158,7 @@ def make_controller(name: str, config, policy_dir: str | None = None):
         path = os.path.join(policy_dir or POLICY_DIR, SHIPPED[name].format(mode=config.action_mode))
         if not os.path.exists(path):
             raise FileNotFoundError(f"no shipped policy for {name!r}: {path} (train one with python -m agents.train)")
-        return load_policy(path, config, name=name)
+        return load_policy(path, config, name=name, policy_input=policy_input)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)} or NAME=FILE.npz, "
                      f"each optionally with {FILTER_SUFFIX} (the CBF safety filter)")
 
@@ -451,8 +462,9 @@ def score_trajectory(traj, episode: dict) -> dict:
     return row
 
 
-def build_controllers(controllers, config, policy_dir: str | None = None):
-    """[(label, brain)] and {label: spec} for names / ``NAME=FILE.npz`` / brain objects; all loaded up front."""
+def build_controllers(controllers, config, policy_dir: str | None = None, policy_input: str = "estimated"):
+    """[(label, brain)] and {label: spec} for names / ``NAME=FILE.npz`` / brain objects; all loaded up front
+    (policies with ``policy_input``, :func:`load_policy`)."""
     brains, specs = [], {}
     for c in controllers:
         if isinstance(c, str):
@@ -461,7 +473,7 @@ def build_controllers(controllers, config, policy_dir: str | None = None):
                 raise ValueError(f"controller {c!r} needs a name: NAME=FILE.npz")
             if "=" in c and not os.path.isfile(c.split("=", 1)[1]):
                 raise ValueError(f"controller {c!r}: no such policy file {c.split('=', 1)[1]!r}")
-            brains.append((label, make_controller(c, config, policy_dir)))
+            brains.append((label, make_controller(c, config, policy_dir, policy_input)))
             specs[label] = c
         else:
             brains.append((getattr(c, "name", type(c).__name__), c))
@@ -477,7 +489,7 @@ def build_controllers(controllers, config, policy_dir: str | None = None):
 def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: str | None = None,
              action_mode: str = "velocity", init_noise: float = 0.0, duration: float | None = None,
              policy_dir: str | None = None, keep_trajectories: bool = False, progress=None, sensing="ideal",
-             n_neighbours: int = 3, obs_layout: int = 2):  # fmt: skip
+             n_neighbours: int = 3, obs_layout: int = 2, policy_input: str = "estimated"):  # fmt: skip
     """Run every controller on every (scenario, seed); return per-episode rows.
 
     ``controllers``: names (see :func:`make_controller`) or brain objects with ``name``/``act``/``reset``.
@@ -486,7 +498,8 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     the first episode runs. ``sensing``: a mode, a dict of SensingSpec options (e.g. from
     :func:`agents.sensing_options.parse_options`) or a SensingSpec; every controller runs under it.
     ``obs_layout`` / ``n_neighbours``: the layout of the brains that have none of their own (the Lyapunov
-    brains built here, plain objects); a policy runs on its file's layout (module docstring). With
+    brains built here, plain objects); a policy runs on its file's layout (module docstring), or under sensing,
+    trained under ideal sensing, on the leader estimate with ``policy_input="estimated"`` (:func:`load_policy`). With
     ``out_dir``: ``episodes.csv``, ``eval_meta.json`` and one ``episodes/*.npz`` per episode
     (:mod:`agents.results`), all :mod:`agents.report` reads.
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
@@ -509,7 +522,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     cfg = EnvConfig(limits=limits, action_mode=action_mode, sensing=sensing, n_neighbours=n_neighbours,
                     obs_layout=obs_layout)  # fmt: skip
     spec = cfg.sensing
-    brains, specs = build_controllers(controllers, cfg, policy_dir)
+    brains, specs = build_controllers(controllers, cfg, policy_dir, policy_input)
     env_of = {}  # label -> (layout, what it was trained under or None)
     for label, brain in brains:
         trained = getattr(brain, "sensing", None)
@@ -530,6 +543,7 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                        "action_mode": action_mode, **sensed, "obs_layout": lay.version,
                        "n_neighbours": lay.n_neighbours, "trained_sensing": trained.mode if trained else "",
                        "trained_sensing_options": options_text(trained) if trained else "",
+                       "policy_input": _input_of(brain),
                        "init_noise": float(init_noise), "duration_s": ep["duration_s"],
                        **score_trajectory(traj, ep), "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 rows.append(row)
@@ -547,11 +561,20 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                 **_sensing_meta(spec), "n_neighbours": cfg.n_neighbours, "obs_layout": cfg.obs_layout,
                 "controller_layouts": {k: v[0].describe() for k, v in env_of.items()},
                 "versions": ver, "policies": _policy_meta(brains, spec), "controller_specs": specs,
+                "policy_input": policy_input,
                 "policy_dir": policy_dir, "episode_files": "episodes/{controller}__{scenario}__s{seed}.npz",
                 }  # fmt: skip
         with open(os.path.join(out_dir, "eval_meta.json"), "w") as fh:
             json.dump(meta, fh, indent=2)
     return (rows, trajs) if keep_trajectories else rows
+
+
+def _input_of(brain) -> str:
+    """A policy's input: "estimated" (the leader estimate, :meth:`~agents.policy.NumpyPolicy.estimating`) or
+    "observed" (the env's observation); "" for the other brains (the Lyapunov brains run their own estimator)."""
+    if getattr(brain, "meta", None) is None:
+        return ""
+    return "estimated" if getattr(brain, "estimated", False) else "observed"
 
 
 def _sensing_meta(spec, prefix: str = "") -> dict:
@@ -574,7 +597,8 @@ def _policy_meta(brains, spec=None):
                           "obs_layout_version": meta.get("obs_layout_version"),
                           "n_neighbours": meta.get("n_neighbours", 0), "obs_dim": meta.get("obs_dim"),
                           "package_version": meta.get("package_version"), "num_timesteps": meta.get("num_timesteps"),
-                          "train_seed": tc.get("seed"), "wall_s": meta.get("wall_s")}  # fmt: skip
+                          "train_seed": tc.get("seed"), "wall_s": meta.get("wall_s"),
+                          "input": _input_of(b)}  # fmt: skip
             trained = getattr(b, "sensing", None)
             if trained is not None:
                 out[label].update(_sensing_meta(trained, "trained_"))
@@ -717,6 +741,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-neighbours", type=_int_in("--n-neighbours", 0, MAX_NEIGHBOURS), default=3,
                    help="neighbour slots K of the layout-2 observation of the Lyapunov brains (policies: their "
                         "file's layout)")  # fmt: skip
+    p.add_argument("--policy-input", default="estimated", choices=POLICY_INPUTS,
+                   help="under --sensing, a policy trained under ideal sensing reads the leader estimate of the "
+                        "three-input law's estimator (estimated) or the sensed values as they are (raw)")  # fmt: skip
     p.add_argument("--out", default="runs/eval")
     p.add_argument("--report", action="store_true", help="also write report.md and figures")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
@@ -736,7 +763,7 @@ def _main(argv) -> int:
         cfg = EnvConfig(limits=args.limits, action_mode=args.action_mode, sensing=sensing,
                         n_neighbours=args.n_neighbours)  # fmt: skip
         names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-        brains, _ = build_controllers(names, cfg)
+        brains, _ = build_controllers(names, cfg, policy_input=args.policy_input)
         listed = args.scenarios if args.scenarios is not None else ("" if args.scenario_file else DEFAULT_SCENARIOS)
         scen = [s.strip() for s in listed.split(",") if s.strip()] + list(args.scenario_file)
         resolve_specs(scen, args.limits)
@@ -751,7 +778,8 @@ def _main(argv) -> int:
               flush=True)  # fmt: skip
 
     rows = evaluate(names, scen, seeds, args.limits, args.out, args.action_mode, args.init_noise, args.duration,
-                    progress=progress, sensing=sensing, n_neighbours=args.n_neighbours)  # fmt: skip
+                    progress=progress, sensing=sensing, n_neighbours=args.n_neighbours,
+                    policy_input=args.policy_input)  # fmt: skip
     from .report import overview_table, setting_lines
 
     print("\n" + "\n".join([*setting_lines(rows), "", *overview_table(rows)]) + "\n")

@@ -380,8 +380,11 @@ class NumpyPolicy:
         validate_meta(meta, where)
         n_hidden = validate_arrays(arrays, meta, where)
         self.meta = meta
-        self.layout = policy_layout(meta, where)
+        self.layout = policy_layout(meta, where)  # what the policy reads from the env
+        self.net_layout = self.layout  # what its network reads (the file's); another only under estimating()
         self.sensing = policy_sensing(meta, where)
+        self.estimated = False  # estimating(): the network reads the leader estimate, not the sensed values
+        self._estimator = None
         self.weights = [(np.asarray(arrays[f"W{k}"], float), np.asarray(arrays[f"b{k}"], float))
                         for k in range(n_hidden)]  # fmt: skip
         self.w_out = np.asarray(arrays["W_out"], float)
@@ -489,11 +492,60 @@ class NumpyPolicy:
             self._set_baseline(config)
         return self
 
+    def estimating(self, config) -> NumpyPolicy:
+        """Run this policy, trained under ideal sensing, in ``config``'s env under another sensing, on the
+        leader estimate of :class:`~baselines.estimators.LeaderEstimator` (the three-input law's), rather than on
+        the raw sensed values it never saw in training (held poses, zero leader velocities under the scanner).
+
+        The env is observation layout 2 with the network's neighbour slots (a layout-1 network: ``config``'s,
+        which it does not read; a safety filter perceives them): its ages and validity flags are what the
+        estimator needs. Every control step the network reads layout 1's 15 entries of the estimated leader
+        (:func:`~baselines.estimators.estimated_observation`), then, for a layout-2 network, ideal sensing's
+        ages and flags (0, 0, 1, 1) and the sensed neighbour block as it is; a residual's gate reads the
+        estimated error, and its law the same estimate (one estimator). A follower with no leader pose yet gets
+        the zero action, as the law commands zero velocity. Under ideal sensing nothing changes: use
+        :meth:`bind`. Returns self, bound to the layout-2 config.
+        """
+        import dataclasses
+
+        from auvform_env.perceive import ObsLayout
+
+        if self.sensing.mode != "ideal" or config.sensing.mode == "ideal":
+            raise ValueError(f"policy {self.name!r}: estimating() runs a policy trained under ideal sensing in an "
+                             f"env with sensing; trained under {self.sensing.mode!r}, "
+                             f"env {config.sensing.mode!r}")  # fmt: skip
+        net = self.net_layout
+        self.layout = ObsLayout(2, net.n_neighbours if net.version == 2 else config.n_neighbours)
+        cfg = dataclasses.replace(config, obs_layout=2, n_neighbours=self.layout.n_neighbours)
+        self.check_compatible(cfg, allow_sensing_mismatch=True)
+        self.bind(cfg)
+        self.estimated = True
+        if not self.residual:
+            from auvform_env.params import Gains
+            from baselines.estimators import LeaderEstimator
+
+            self._estimator = LeaderEstimator(cfg.control_dt, Gains().a, cfg.sensing.scanner_on)
+        return self
+
+    def _network_input(self, obs, est):
+        """The network's observation: ``obs`` itself, or under :meth:`estimating` the estimated one."""
+        if not self.estimated:
+            return obs
+        from baselines.estimators import estimated_observation
+
+        x = obs[:, : self.net_layout.dim].copy()
+        x[:, :15] = estimated_observation(obs, est)
+        if self.net_layout.version == 2:
+            x[:, 15:19] = (0.0, 0.0, 1.0, 1.0)  # ideal sensing's ages and validity flags
+        return x
+
     def reset(self, seed=None):
         self._held = None
         self._count = 0
         if self._baseline is not None:
             self._baseline.reset(seed)
+        if self._estimator is not None:
+            self._estimator.reset()
 
     def normalize(self, obs) -> np.ndarray:
         obs = np.asarray(obs, dtype=float)
@@ -513,15 +565,23 @@ class NumpyPolicy:
         if obs.ndim != 2 or obs.shape[1] != self.layout.dim:
             raise ValueError(f"policy {self.name!r} takes observations of {_describe_layout(self.layout)}, got shape "
                              f"{obs.shape}; run it in an env with that layout")  # fmt: skip
+        base = est = None
+        if self.residual:
+            base, est = self._baseline.act_and_estimate(obs)  # every step: the estimator integrates per call
+        elif self._estimator is not None:
+            est = self._estimator(np.asarray(obs, dtype=float))
+        x = self._network_input(obs, est)
         if self.action_repeat > 1:
             if self._held is None or self._held.shape[0] != obs.shape[0] or self._count % self.action_repeat == 0:
-                self._held = self.policy_action(self.normalize(obs))
+                self._held = self.policy_action(self.normalize(x))
             self._count += 1
             a = self._held
         else:
-            a = self.policy_action(self.normalize(obs))
+            a = self.policy_action(self.normalize(x))
         if self.residual:
-            a = residual_action(self._baseline.act(obs), a, self.residual_scale, obs, self.residual_gate)
+            a = residual_action(base, a, self.residual_scale, x, self.residual_gate)
+        if self.estimated:
+            a = np.where(est.hold[:, None], 0.0, a)  # no leader pose yet: stop and wait, as the law does
         return a.astype(np.float32)
 
     def __repr__(self):

@@ -216,6 +216,8 @@ def setting_lines(rows) -> list:
             if trained:
                 opts = r.get("trained_sensing_options", "")
                 txt += f", trained under {trained}" + (f" ({opts})" if opts else "")
+            if r.get("policy_input", "") == "estimated":
+                txt += ", reading the leader estimate"
             if txt not in kinds:
                 kinds.append(txt)
         parts.append(f"{c} ({'; '.join(kinds)})")

@@ -22,7 +22,7 @@ import numpy as np
 
 ROW_FIELDS = (
     "controller", "scenario", "seed", "limits", "action_mode", "sensing", "sensing_options", "obs_layout",
-    "n_neighbours", "trained_sensing", "trained_sensing_options", "init_noise", "duration_s", "steps",
+    "n_neighbours", "trained_sensing", "trained_sensing_options", "policy_input", "init_noise", "duration_s", "steps",
     "return", "return_per_follower", "settling_time_s", "steady_rms_m", "steady_rms_mean_m",
     "steady_rms_heading_rad", "peak_force_u", "peak_force_v", "peak_force_r", "rms_force_u", "rms_force_v",
     "rms_force_r", "control_effort", "min_separation_m", "collision", "formation_lost", "numerical_error",
@@ -30,13 +30,13 @@ ROW_FIELDS = (
     "wall_s",
 )  # fmt: skip
 OPTIONAL_FIELDS = {"sensing": "ideal", "sensing_options": "", "obs_layout": 1, "n_neighbours": 0,
-                   "trained_sensing": "", "trained_sensing_options": "", "safety_filter": "none",
+                   "trained_sensing": "", "trained_sensing_options": "", "policy_input": "", "safety_filter": "none",
                    "episode_cost": math.nan, "cost_rate": math.nan, "filter_rate": 0.0,
                    "filter_correction_mps": 0.0}  # fmt: skip
 """columns an ``episodes.csv`` written before sensing and layout 2 lacks: its rows read as these values (release
 0.1 evaluated every controller on layout 1 under ideal sensing)"""
 TEXT_FIELDS = ("controller", "scenario", "limits", "action_mode", "sensing", "sensing_options", "trained_sensing",
-               "trained_sensing_options", "safety_filter")  # fmt: skip
+               "trained_sensing_options", "policy_input", "safety_filter")  # fmt: skip
 INT_FIELDS = ("seed", "steps", "obs_layout", "n_neighbours")
 FLAG_FIELDS = ("collision", "formation_lost", "numerical_error", "terminated_early")
 EPISODE_DIR = "episodes"

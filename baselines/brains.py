@@ -75,8 +75,14 @@ class LyapunovFollower:
 
     def command(self, obs):
         """Velocity command (M, 3) in physical units for observations (M, D)."""
+        return self.command_and_estimate(obs)[0]
+
+    def command_and_estimate(self, obs):
+        """:meth:`command` and the leader :class:`~baselines.estimators.Estimate` it was computed from (None when
+        no estimator runs: ideal sensing, or layout 1), so a residual policy reads the same estimate."""
         obs = np.asarray(obs, dtype=float)
         self._check(obs)
+        est = None
         if self._estimator is None:
             ex, ey, ephi = obs[:, 0], obs[:, 1], obs[:, 2]
             psi = np.arctan2(obs[:, 3], obs[:, 4])
@@ -101,10 +107,14 @@ class LyapunovFollower:
         cmd = np.stack([uc, vc, rc], axis=-1)
         if hold is not None:
             cmd[hold] = 0.0  # no leader information yet: stop and wait (estimators module docstring)
-        return cmd
+        return cmd, est
 
     def act(self, obs):
-        cmd = self.command(obs)
+        return self.act_and_estimate(obs)[0]
+
+    def act_and_estimate(self, obs):
+        """:meth:`act` and the estimate of :meth:`command_and_estimate`."""
+        cmd, est = self.command_and_estimate(obs)
         if self.config.action_mode == "force":
             obs = np.asarray(obs, dtype=float)
             ui, vi, ri = obs[:, 5], obs[:, 6], obs[:, 7]
@@ -113,4 +123,4 @@ class LyapunovFollower:
             cmd = np.stack(
                 velocity_loop(ui, vi, ri, *cmd.T, z, z, z, K[0], K[1], K[2], *self.vehicle.coefficients()), axis=-1
             )
-        return np.clip(cmd / self.scale, -1.0, 1.0).astype(np.float32)
+        return np.clip(cmd / self.scale, -1.0, 1.0).astype(np.float32), est

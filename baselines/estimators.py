@@ -227,6 +227,22 @@ class Estimate(NamedTuple):
     hold: np.ndarray  # bool: no leader pose yet (entry 17 = 0): command zero velocity
 
 
+def estimated_observation(obs, est: Estimate) -> np.ndarray:
+    """(M, 15) float32: layout 1's observation (:data:`auvform_env.observe.OBS_NAMES`) of the estimated leader.
+
+    Entries 0-4 and 8-14 come from ``est`` (e, sin/cos psi, the leader twist, rho_d, sin/cos phi_d, phi_d_rate),
+    the follower's own twist 5-7 from ``obs`` (its navigation is exact), clipped to layout 1's bounds: what the
+    env would have observed under ideal sensing were the estimate the truth. A policy trained under ideal sensing
+    reads this under another sensing (:class:`agents.policy.NumpyPolicy`), the estimate its Lyapunov law acts on.
+    """
+    from auvform_env.observe import OBS_HIGH, OBS_LOW
+
+    obs = np.asarray(obs, dtype=float)
+    cols = (est.ex, est.ey, est.ephi, np.sin(est.psi), np.cos(est.psi), obs[:, 5], obs[:, 6], obs[:, 7], est.u,
+            est.v, est.r, est.rho_d, np.sin(est.phi_d), np.cos(est.phi_d), est.phi_d_rate)  # fmt: skip
+    return np.clip(np.stack(cols, axis=-1), OBS_LOW, OBS_HIGH).astype(np.float32)
+
+
 # ---------------------------------------------------------------------------------------------- the filter
 class ScanFilter:
     """Alpha-beta filter with constant-twist prediction on scanned leader poses in a private frame (module
@@ -389,4 +405,4 @@ class LeaderEstimator:
 
 __all__ = ["twist_arc", "dead_reckon", "leader_from_error", "error_from_leader", "slot_update", "identify_kappa",
            "growing_gains", "alpha_beta_noise_ratios", "benedict_bordner", "FilterGains", "Estimate", "ScanFilter",
-           "LeaderEstimator"]  # fmt: skip
+           "LeaderEstimator", "estimated_observation"]  # fmt: skip

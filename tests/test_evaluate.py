@@ -468,14 +468,20 @@ def test_sensing_reaches_every_controller_and_is_recorded(tmp_path):
     again = ev.evaluate(names, sensing=opts, **kw)  # the sensors' noise and losses come from the seed
     assert strip(again) == strip(sensed)
     back = results.read_rows(str(tmp_path / "run" / "episodes.csv"))
+    # the layout-1 policies, trained under ideal sensing, read the leader estimate in a layout-2 env (the default
+    # policy_input="estimated"; tests/test_estimated_input.py)
     assert [(r["sensing"], r["obs_layout"], r["n_neighbours"], r["trained_sensing"]) for r in back] == [
-        ("scanner+acoustic", 2, 3, ""), ("scanner+acoustic", 1, 0, "ideal"), ("scanner+acoustic", 1, 0, "ideal")]
+        ("scanner+acoustic", 2, 3, ""), ("scanner+acoustic", 2, 3, "ideal"), ("scanner+acoustic", 2, 3, "ideal")]
     meta = results.read_meta(str(tmp_path / "run"))
     assert meta["sensing_mode"] == "scanner+acoustic" and meta["sensing"]["acoustic"]["latency_s"] == 2.0
-    assert meta["n_neighbours"] == 3 and meta["controller_layouts"]["ppo"]["obs_dim"] == 15
-    assert meta["controller_layouts"]["lyapunov-3in"]["obs_dim"] == 37
+    assert meta["n_neighbours"] == 3 and meta["controller_layouts"]["ppo"]["obs_dim"] == 37
+    assert meta["controller_layouts"]["lyapunov-3in"]["obs_dim"] == 37 and meta["policy_input"] == "estimated"
     for p in ("ppo", "residual"):
         assert meta["policies"][p]["trained_sensing_mode"] == "ideal" and meta["policies"][p]["sensing_mismatch"]
+        assert meta["policies"][p]["input"] == "estimated" and meta["policies"][p]["obs_dim"] == 15
+    raw = ev.evaluate(names, sensing=opts, policy_input="raw", **kw)
+    assert [(r["obs_layout"], r["n_neighbours"]) for r in raw] == [(2, 3), (1, 0), (1, 0)]
+    assert strip(raw[:1]) == strip(sensed[:1])  # the law is the same either way
 
 
 def test_bad_sensing_options_are_refused_before_any_episode(monkeypatch):
@@ -514,12 +520,13 @@ def test_cli_evaluate_under_sensing_end_to_end(tmp_path, capsys):
     rows = results.read_rows(str(out / "episodes.csv"))
     assert [r["controller"] for r in rows] == ["lyapunov-3in", "ppo", "residual"]
     assert {r["sensing"] for r in rows} == {"scanner+acoustic"}
-    assert [(r["obs_layout"], r["n_neighbours"], r["trained_sensing"]) for r in rows] == [
-        (2, 3, ""), (1, 0, "ideal"), (1, 0, "ideal")]  # fmt: skip
+    assert [(r["obs_layout"], r["n_neighbours"], r["trained_sensing"], r["policy_input"]) for r in rows] == [
+        (2, 3, "", ""), (2, 3, "ideal", "estimated"), (2, 3, "ideal", "estimated")]  # fmt: skip
     assert all(r["steps"] == 500 and math.isfinite(r["return"]) for r in rows)
     header = (out / "episodes.csv").read_text().splitlines()[0].split(",")
     assert {"sensing", "sensing_options", "obs_layout", "n_neighbours", "trained_sensing"} <= set(header)
-    assert "Sensing: `scanner+acoustic`." in printed and "ppo (layout 1, trained under ideal)" in printed
+    assert "Sensing: `scanner+acoustic`." in printed
+    assert "ppo (layout 2, K=3, trained under ideal, reading the leader estimate)" in printed
     assert "| scenario | lyapunov-3in | ppo | residual |" in printed
     rc = main(["evaluate", "--sensing", "acoustic", "--sensing-option", "acoustic.latency_s=2", "--controllers",
                "lyapunov-3in", "--scenarios", "F1", "--seeds", "0", "--duration", "1", "--out", str(tmp_path / "o")])
@@ -535,7 +542,8 @@ def test_report_shows_the_sensing_when_rows_differ(tmp_path):
     ev.evaluate(["lyapunov-3in", "ppo"], out_dir=str(tmp_path / "a"), **kw)
     ev.evaluate(["lyapunov-3in", "ppo"], sensing="scanner", out_dir=str(tmp_path / "b"), **kw)
     text = open(write_report(str(tmp_path / "b"), figures=False)).read()
-    assert "Sensing: `scanner`." in text and "ppo (layout 1, trained under ideal)" in text
+    assert "Sensing: `scanner`." in text
+    assert "ppo (layout 2, K=3, trained under ideal, reading the leader estimate)" in text
     assert "| ppo |" in text and "[scanner]" not in text  # one sensing: the labels stay
     both = tmp_path / "both"
     both.mkdir()

@@ -1,0 +1,138 @@
+"""Policies trained under ideal sensing, evaluated under sensing, read the three-input law's leader estimate
+(``NumpyPolicy.estimating``; ``auvform evaluate --policy-input estimated``, the default): the reconstruction is
+layout 1's observation of the estimate, a residual's law and network read one estimator, ideal sensing is
+untouched, and on F1 under the scanner the estimate gives the shipped residual the law's precision."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from agents.evaluate import evaluate, load_policy, make_controller
+from agents.policy import NumpyPolicy
+from auvform_env import parallel_env
+from auvform_env.config import EnvConfig
+from auvform_env.observe import OBS_HIGH, OBS_LOW
+from auvform_env.perceive import ObsLayout
+from baselines.brains import LyapunovFollower
+from baselines.estimators import Estimate, estimated_observation
+
+POLICY_DIR = os.path.join(os.path.dirname(__file__), "..", "agents", "policies")
+RESIDUAL = os.path.join(POLICY_DIR, "residual_velocity.npz")
+PPO = os.path.join(POLICY_DIR, "ppo_velocity.npz")
+
+
+def _rollout_obs(sensing, steps=60, seed=3):
+    """Layout-2 (K = 3) observations of F1's followers over ``steps`` steps of the three-input law."""
+    cfg = EnvConfig(sensing=sensing)
+    env = parallel_env("F1", sensing=sensing)
+    law = LyapunovFollower("three-input", config=cfg)
+    obs, _ = env.reset(seed=seed)
+    out = []
+    for _ in range(steps):
+        o = np.stack([obs[a] for a in env.agents])
+        out.append(o)
+        act = law.act(o)
+        obs, *_ = env.step({a: act[i] for i, a in enumerate(env.agents)})
+    return out
+
+
+def test_estimated_observation_of_an_exact_estimate_is_the_observation():
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-3, 3, (64, 19)).astype(np.float32)
+    psi, phi_d = rng.uniform(-np.pi, np.pi, (2, 64))
+    obs[:, 3], obs[:, 4], obs[:, 12], obs[:, 13] = np.sin(psi), np.cos(psi), np.sin(phi_d), np.cos(phi_d)
+    obs[:, 11] = np.abs(obs[:, 11])
+    o = obs.astype(float)
+    est = Estimate(o[:, 0], o[:, 1], o[:, 2], np.arctan2(o[:, 3], o[:, 4]), np.arctan2(o[:, 12], o[:, 13]), o[:, 8],
+                   o[:, 9], o[:, 10], o[:, 14], o[:, 11], np.zeros(64, bool))  # fmt: skip
+    x = estimated_observation(obs, est)
+    assert x.dtype == np.float32 and x.shape == (64, 15)
+    np.testing.assert_allclose(x, obs[:, :15], rtol=0, atol=2e-7)
+    far = est._replace(ex=np.full(64, 1e3), u=np.full(64, -1e3))  # clipped to layout 1's bounds
+    x = estimated_observation(obs, far)
+    assert np.all(x[:, 0] == OBS_HIGH[0]) and np.all(x[:, 8] == OBS_LOW[8])
+
+
+def test_ideal_sensing_is_untouched():
+    cfg = EnvConfig(obs_layout=1)
+    pol = load_policy(RESIDUAL, cfg)
+    assert not pol.estimated and pol.layout == ObsLayout(1, 0) and pol._estimator is None
+    raw = load_policy(RESIDUAL, cfg, policy_input="raw")
+    obs = np.random.default_rng(1).uniform(-1, 1, (5, 15)).astype(np.float32)
+    np.testing.assert_array_equal(pol.act(obs), raw.act(obs))
+
+
+@pytest.mark.parametrize("path", [RESIDUAL, PPO], ids=["residual", "ppo"])
+def test_under_sensing_the_network_reads_the_estimate(path):
+    cfg = EnvConfig(sensing="scanner")
+    pol = load_policy(path, cfg)
+    assert pol.estimated and pol.layout == ObsLayout(2, 3) and pol.net_layout == ObsLayout(1, 0)
+    assert pol.config.sensing.mode == "scanner" and pol.config.layout == ObsLayout(2, 3)
+    # an independent law on the same observations: its estimate, fed to the bare network, gives the same actions
+    law = LyapunovFollower("three-input", config=pol.config)
+    net = NumpyPolicy.load(path)  # the file as it is: no estimator of its own
+    pol.reset(0)
+    for t, obs in enumerate(_rollout_obs("scanner")):
+        base, est = law.act_and_estimate(obs)
+        a = pol.act(obs)
+        x = estimated_observation(obs, est)
+        if net.action_repeat == 1 or t % net.action_repeat == 0:
+            held = net.policy_action(net.normalize(x))
+        want = held
+        if net.residual:
+            from agents.policy import residual_action
+
+            want = residual_action(base, held, net.residual_scale, x, net.residual_gate)
+        want = np.where(est.hold[:, None], 0.0, want).astype(np.float32)
+        np.testing.assert_array_equal(a, want)
+
+
+def test_estimating_refuses_what_it_cannot_do(tmp_path):
+    pol = NumpyPolicy.load(RESIDUAL)
+    with pytest.raises(ValueError, match="trained under ideal sensing in an env with sensing"):
+        pol.estimating(EnvConfig())  # ideal env: nothing to estimate
+    with pytest.raises(ValueError, match="policy_input must be one of estimated, raw"):
+        load_policy(RESIDUAL, EnvConfig(sensing="scanner"), policy_input="filtered")
+    with pytest.raises(ValueError, match="policy_input must be one of"):
+        make_controller("residual", EnvConfig(sensing="scanner"), policy_input="")
+
+
+def test_raw_input_keeps_the_file_layout():
+    pol = load_policy(RESIDUAL, EnvConfig(sensing="scanner"), policy_input="raw")
+    assert not pol.estimated and pol.layout == ObsLayout(1, 0)
+
+
+def test_the_estimate_gives_the_residual_the_law_precision_under_the_scanner():
+    """F1@realistic under the scanner, 20 s, seeds 0-1: on the raw sensed values (zero leader velocities, held
+    poses) the shipped residual is far worse than the law (0.41 against 0.16 m on full episodes); on the estimate
+    it is within 15 % of the law."""
+    kw = dict(scenarios=["F1"], seeds=[0, 1], sensing="scanner", duration=20.0, init_noise=0.5)
+    rows = evaluate(["lyapunov-3in", "residual"], **kw)
+    raw = evaluate(["residual"], policy_input="raw", **kw)
+
+    def mean(rs, c):
+        return float(np.mean([r["steady_rms_m"] for r in rs if r["controller"] == c]))
+
+    law, est, unest = mean(rows, "lyapunov-3in"), mean(rows, "residual"), mean(raw, "residual")
+    assert all(r["obs_layout"] == 2 for r in rows) and all(r["obs_layout"] == 1 for r in raw)
+    assert est <= 1.15 * law, (est, law)
+    assert unest > 1.5 * est, (unest, est)
+
+
+def test_evaluation_cli_takes_policy_input(tmp_path, capsys):
+    from agents.evaluate import main
+
+    out = tmp_path / "ev"
+    assert main(["--controllers", "residual", "--scenarios", "F1", "--seeds", "0", "--duration", "1",
+                 "--sensing", "acoustic", "--policy-input", "raw", "--out", str(out)]) == 0  # fmt: skip
+    import json
+
+    meta = json.loads((out / "eval_meta.json").read_text())
+    assert meta["policy_input"] == "raw" and meta["policies"]["residual"]["input"] == "observed"
+    assert main(["--policy-input", "bogus"]) == 2
+    err = capsys.readouterr().err
+    assert "argument --policy-input: invalid choice: 'bogus' (choose from 'estimated', 'raw')" in err
+
