@@ -30,14 +30,23 @@ ideal | scanner | acoustic | scanner+acoustic, parameters by ``--sensing-option 
 episode's seed, so they are paired too), each in an env of *its own* observation layout: the Lyapunov brains
 layout 2 with ``--n-neighbours`` K (default 3), a policy file its file's layout (the shipped ``ppo`` and
 ``residual`` are layout 1: 15 floats). A policy trained under another sensing than the evaluation's runs anyway
-(that is the robustness test) and its rows say what it was trained under. Scores come from the true state,
-whatever the sensing. Rows record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``,
-``n_neighbours``, ``trained_sensing`` and ``trained_sensing_options`` (:data:`agents.results.ROW_FIELDS`).
+(that is the robustness test) and its rows say what it was trained under. A policy trained under *ideal*
+sensing, evaluated under sensing, reads by default (``--policy-input estimated``) what the three-input law
+acts on: the leader estimate of :class:`baselines.estimators.LeaderEstimator`, dead-reckoned over the
+information's age and filtered from the scans, as layout 1's 15 entries, in a layout-2 env (K = ``--n-neighbours``
+for a layout-1 network), and a residual's law and network read the same estimate
+(:meth:`agents.policy.NumpyPolicy.estimating`). Its network never saw held poses and zero leader velocities,
+and on them the shipped residual is 2.5x worse than its own law (F1 under the scanner: 0.41 against 0.16 m;
+on the estimate 0.16 m). ``--policy-input raw`` feeds the sensed values as they are. Policies trained under
+a sensing read its observation as in training. Scores come from the true state, whatever the sensing. Rows
+record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``, ``n_neighbours``,
+``trained_sensing``, ``trained_sensing_options`` and ``policy_input`` ("estimated" or "observed" for a
+policy, "" for the Lyapunov brains; :data:`agents.results.ROW_FIELDS`).
 
 User errors (bad seeds, unknown controllers or scenarios, an ``--out`` that is a file or not
 writable, a negative ``--init-noise``, a non-positive ``--duration``, an unknown ``--sensing``, a bad
-``--sensing-option`` or ``--n-neighbours``) are found before the first episode and reported on one line,
-exit status 2 (``--debug``: the traceback).
+``--sensing-option``, ``--n-neighbours`` or ``--policy-input``) are found before the first episode and
+reported on one line, exit status 2 (``--debug``: the traceback).
 """
 
 from __future__ import annotations

@@ -161,6 +161,11 @@ class TrainConfig:
     input scale (their std over training is ~2 m); errors beyond clip_obs x std / gain then saturate. The exported
     policy folds it into obs_var (exactly), so the policy file's format and its evaluation are unchanged;
     1 (default): plain VecNormalize"""
+    neighbour_obs_gain: float = 1.0
+    """sb3 only, layout 2 with neighbours: multiply the normalised neighbour block (entries 19 on) by this before
+    the clip. Below 1 the network starts out as if it had no neighbour inputs (their unit-variance positions and
+    velocities otherwise weigh as much as the error at the first layer; a K = 3 block is 18 of 37 inputs) and
+    learns to use them more slowly. Folded into the exported obs_var like error_obs_gain; 1 (default): none"""
     init_from: str | None = None
     """start from the final policy and VecNormalize statistics of this earlier run directory (fine-tuning);
     the hyper-parameters, optimiser and step count are this run's own"""
@@ -270,6 +275,14 @@ class TrainConfig:
             raise ValueError(f"error_obs_gain must be a finite number in (0, 1e3], got {g!r}")
         if g != 1 and self.engine != "sb3":
             raise ValueError(f"error_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
+        g = self.neighbour_obs_gain
+        if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
+            raise ValueError(f"neighbour_obs_gain must be a finite number in (0, 1e3], got {g!r}")
+        if g != 1 and self.engine != "sb3":
+            raise ValueError(f"neighbour_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
+        if g != 1 and not (self.obs_layout == 2 and self.n_neighbours >= 1):
+            raise ValueError(f"neighbour_obs_gain needs obs_layout=2 with n_neighbours >= 1 (a neighbour block), "
+                             f"got obs_layout={self.obs_layout}, n_neighbours={self.n_neighbours}")  # fmt: skip
         w = self.abs_error_weight
         if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 1e6):
             raise ValueError(f"abs_error_weight must be a finite number in [0, 1e6], got {w!r}")

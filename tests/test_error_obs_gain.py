@@ -1,4 +1,5 @@
-"""TrainConfig.error_obs_gain: the SB3 engine's gain on the normalised e_x, e_y, folded into the export (fast)."""
+"""TrainConfig.error_obs_gain and neighbour_obs_gain: the SB3 engine's gains on the normalised e_x, e_y and on the
+neighbour block, folded into the export (fast)."""
 
 from __future__ import annotations
 
@@ -91,3 +92,54 @@ def test_init_from_needs_the_same_gain(tmp_path):
     check_init_from_layout(TrainConfig(error_obs_gain=5.0, init_from=str(src), **BASE))
     with pytest.raises(ValueError, match="--error-obs-gain 5, this run has --error-obs-gain 1"):
         check_init_from_layout(TrainConfig(init_from=str(src), **BASE))
+
+
+# ----------------------------------------------------------------------------- the neighbour block's gain
+L2 = dict(BASE, obs_layout=2, n_neighbours=2)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.5, float("nan"), True, 5e3])
+def test_bad_neighbour_gain_refused(bad):
+    with pytest.raises(ValueError, match=r"neighbour_obs_gain must be a finite number in \(0, 1e3\]"):
+        TrainConfig(neighbour_obs_gain=bad, **L2)
+
+
+def test_neighbour_gain_needs_a_neighbour_block_and_sb3():
+    with pytest.raises(ValueError, match="neighbour_obs_gain needs obs_layout=2 with n_neighbours >= 1"):
+        TrainConfig(neighbour_obs_gain=0.2, **dict(BASE, obs_layout=1))
+    with pytest.raises(ValueError, match="got obs_layout=2, n_neighbours=0"):
+        TrainConfig(neighbour_obs_gain=0.2, **dict(BASE, obs_layout=2, n_neighbours=0))
+    with pytest.raises(ValueError, match="neighbour_obs_gain is implemented by the sb3 engine only"):
+        TrainConfig(engine="rllib", neighbour_obs_gain=0.2, **L2)
+
+
+def test_neighbour_gain_scales_only_the_block_and_the_export_matches(tmp_path):
+    cfg = TrainConfig(neighbour_obs_gain=0.2, error_obs_gain=4.0, **L2)
+    model, vecnorm, raw = _stepped(cfg)
+    assert raw.shape[1] == 19 + 6 * 2
+    vecnorm.clip_obs = 1e9
+    plain = (raw - vecnorm.obs_rms.mean) / np.sqrt(vecnorm.obs_rms.var + vecnorm.epsilon)
+    z = vecnorm.normalize_obs(raw)
+    np.testing.assert_allclose(z[:, :2], 4.0 * plain[:, :2], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(z[:, 2:19], plain[:, 2:19], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(z[:, 19:], 0.2 * plain[:, 19:], rtol=1e-5, atol=1e-6)
+    vecnorm.clip_obs = 10.0
+    path = export_policy(model, vecnorm, {"train_config": cfg.to_json()}, str(tmp_path / "policy.npz"),
+                         config=cfg.env_config())  # fmt: skip
+    pol = NumpyPolicy.load(path, config=cfg.env_config())
+    np.testing.assert_allclose(pol.normalize(raw), vecnorm.normalize_obs(raw), rtol=1e-5, atol=1e-5)
+    vecnorm.save(str(tmp_path / "vn.pkl"))
+    loaded = VecNormalize.load(str(tmp_path / "vn.pkl"), build_env(cfg))
+    assert loaded.neighbour_gain == 0.2
+    np.testing.assert_allclose(loaded.normalize_obs(raw), vecnorm.normalize_obs(raw))
+
+
+def test_init_from_needs_the_same_neighbour_gain(tmp_path):
+    from agents.engines.common import check_init_from_layout
+
+    src = tmp_path / "src"
+    os.makedirs(src)
+    with open(src / "config.json", "w") as fh:
+        json.dump(TrainConfig(neighbour_obs_gain=0.3, **L2).to_json(), fh)
+    with pytest.raises(ValueError, match="--neighbour-obs-gain 0.3, this run has --neighbour-obs-gain 1"):
+        check_init_from_layout(TrainConfig(init_from=str(src), **L2))

@@ -142,9 +142,9 @@ def _layout_text(obs_layout: int, n_neighbours: int) -> str:
 
 
 def check_init_from_layout(cfg) -> None:
-    """ValueError unless ``cfg.init_from``'s run was trained with ``cfg``'s algorithm, observation layout and
-    error_obs_gain (the networks' input sizes and the VecNormalize statistics are theirs). A run without
-    config.json is not checked."""
+    """ValueError unless ``cfg.init_from``'s run was trained with ``cfg``'s algorithm, observation layout,
+    error_obs_gain and neighbour_obs_gain (the networks' input sizes and the VecNormalize statistics are theirs).
+    A run without config.json is not checked."""
     path = os.path.join(cfg.init_from, "config.json")
     if not os.path.exists(path):
         return
@@ -156,10 +156,12 @@ def check_init_from_layout(cfg) -> None:
     if src.algorithm != cfg.algorithm:  # mappo's critic reads more than the observation: not ppo's networks
         raise ValueError(f"--init-from {cfg.init_from} was trained with --algorithm {src.algorithm}, this run has "
                          f"--algorithm {cfg.algorithm}; give the same algorithm")  # fmt: skip
-    gains = (getattr(src, "error_obs_gain", 1.0), getattr(cfg, "error_obs_gain", 1.0))
-    if gains[0] != gains[1]:  # the policy's first layer was trained on inputs of the source run's gain
-        raise ValueError(f"--init-from {cfg.init_from} was trained with --error-obs-gain {gains[0]:g}, this run has "
-                         f"--error-obs-gain {gains[1]:g}; give the same gain")  # fmt: skip
+    for name in ("error_obs_gain", "neighbour_obs_gain"):
+        gains = (getattr(src, name, 1.0), getattr(cfg, name, 1.0))
+        flag = "--" + name.replace("_", "-")
+        if gains[0] != gains[1]:  # the policy's first layer was trained on inputs of the source run's gain
+            raise ValueError(f"--init-from {cfg.init_from} was trained with {flag} {gains[0]:g}, this run has "
+                             f"{flag} {gains[1]:g}; give the same gain")  # fmt: skip
     mine = (cfg.obs_layout, cfg.n_neighbours if cfg.obs_layout == 2 else 0)
     theirs = (src.obs_layout, src.n_neighbours if src.obs_layout == 2 else 0)
     if mine != theirs:

@@ -69,8 +69,8 @@ which is exactly the filter's ``(x - mean) / (std + 1e-8)``.
 Not honoured (a ValueError naming the field): ``algorithm="mappo"`` (this engine trains the shared-critic-free
 PPO), ``init_from`` / ``reset_log_std`` (fine-tuning loads an SB3 model), ``progress_bar="bar"`` (RLlib has no
 live bar: status lines are printed instead, ``auto`` and ``lines`` are accepted), ``abs_error_weight`` > 0,
-``learning_rate_final`` and ``error_obs_gain`` != 1 (refused by :class:`~agents.train.TrainConfig`: the shaping,
-the schedule and the gain live in the SB3 engine).
+``learning_rate_final``, ``error_obs_gain`` and ``neighbour_obs_gain`` != 1 (refused by
+:class:`~agents.train.TrainConfig`: the shaping, the schedule and the gains live in the SB3 engine).
 
 Run directory: ``config.json``; ``checkpoint/`` (``algo/``: ``Algorithm.save_to_path``, weights, optimiser and
 filter statistics; ``state.json``: ``num_timesteps``, ``wall_s``), written every ``checkpoint_every`` steps, on

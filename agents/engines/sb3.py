@@ -49,6 +49,7 @@ from agents.engines.common import (
 from agents.policy import NumpyPolicy, export_policy, residual_action
 from agents.progress import StatusLine, shows_bar
 from agents.sb3_vec import FormationVecEnv
+from auvform_env.perceive import NB0
 
 CHECKPOINT_DIR = "checkpoint"
 CHECKPOINT_FILES = ("state.json", "model.zip", "vecnormalize.pkl")
@@ -161,22 +162,27 @@ class TrainingReward(VecEnvWrapper):
 
 
 ERROR_DIMS = (0, 1)
+NEIGHBOUR_START = NB0  # the first entry of layout 2's neighbour block
 """e_x, e_y: the first two entries of every observation layout (auvform_env.observe)"""
 
 
 class GainVecNormalize(VecNormalize):
-    """VecNormalize whose normalised e_x, e_y are multiplied by ``obs_gain`` before the clip
-    (:attr:`TrainConfig.error_obs_gain`). :func:`exported_obs_var` folds the gain into the variance that
-    :func:`agents.policy.export_policy` writes: ``(var + eps) / gain^2 - eps``, so that the policy file's
-    ``(x - mean) / sqrt(obs_var + eps)`` is exactly this normalisation."""
+    """VecNormalize whose normalised e_x, e_y are multiplied by ``obs_gain`` (:attr:`TrainConfig.error_obs_gain`)
+    and whose normalised layout-2 neighbour block (entries 19 on) by ``neighbour_gain``
+    (:attr:`TrainConfig.neighbour_obs_gain`), before the clip. :func:`exported_obs_var` folds the gains into the
+    variance that :func:`agents.policy.export_policy` writes: ``(var + eps) / gain^2 - eps``, so that the policy
+    file's ``(x - mean) / sqrt(obs_var + eps)`` is exactly this normalisation."""
 
-    def __init__(self, venv, obs_gain: float = 1.0, **kwargs):
+    def __init__(self, venv, obs_gain: float = 1.0, neighbour_gain: float = 1.0, **kwargs):
         super().__init__(venv, **kwargs)
         self.obs_gain = float(obs_gain)
+        self.neighbour_gain = float(neighbour_gain)
 
     def gain_vector(self, dim: int) -> np.ndarray:
         g = np.ones(dim)
         g[list(ERROR_DIMS)] = self.obs_gain
+        if dim > NEIGHBOUR_START:  # a layout-2 observation with neighbour slots (layout 1 has 15 entries)
+            g[NEIGHBOUR_START:] = getattr(self, "neighbour_gain", 1.0)  # statistics saved before the option: 1
         return g
 
     def _normalize_obs(self, obs, obs_rms):
@@ -280,11 +286,12 @@ def _new_model(cfg, vecnorm):
 
 def _start(cfg, venv):
     """(model, VecNormalize) of a new run; with ``init_from``, that run's policy and observation statistics."""
-    gain = getattr(cfg, "error_obs_gain", 1.0)
-    if gain == 1:
+    gain, nb_gain = getattr(cfg, "error_obs_gain", 1.0), getattr(cfg, "neighbour_obs_gain", 1.0)
+    if gain == 1 and nb_gain == 1:
         vecnorm = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0)
     else:
-        vecnorm = GainVecNormalize(venv, obs_gain=gain, norm_obs=True, norm_reward=False, clip_obs=10.0)
+        vecnorm = GainVecNormalize(venv, obs_gain=gain, neighbour_gain=nb_gain, norm_obs=True, norm_reward=False,
+                                   clip_obs=10.0)  # fmt: skip
     model = _new_model(cfg, vecnorm)
     if cfg.init_from:
         check_init_from_layout(cfg)
