@@ -82,17 +82,6 @@ def test_gain_survives_save_and_load(tmp_path):
     np.testing.assert_allclose(loaded.normalize_obs(raw), vecnorm.normalize_obs(raw))
 
 
-def test_init_from_needs_the_same_gain(tmp_path):
-    from agents.engines.common import check_init_from_layout
-
-    src = tmp_path / "src"
-    os.makedirs(src)
-    with open(src / "config.json", "w") as fh:
-        json.dump(TrainConfig(error_obs_gain=5.0, **BASE).to_json(), fh)
-    check_init_from_layout(TrainConfig(error_obs_gain=5.0, init_from=str(src), **BASE))
-    with pytest.raises(ValueError, match="--error-obs-gain 5, this run has --error-obs-gain 1"):
-        check_init_from_layout(TrainConfig(init_from=str(src), **BASE))
-
 
 # ----------------------------------------------------------------------------- the neighbour block's gain
 L2 = dict(BASE, obs_layout=2, n_neighbours=2)
@@ -134,12 +123,15 @@ def test_neighbour_gain_scales_only_the_block_and_the_export_matches(tmp_path):
     np.testing.assert_allclose(loaded.normalize_obs(raw), vecnorm.normalize_obs(raw))
 
 
-def test_init_from_needs_the_same_neighbour_gain(tmp_path):
+@pytest.mark.parametrize("field, value, base", [("error_obs_gain", 5.0, BASE), ("neighbour_obs_gain", 0.3, L2)])
+def test_init_from_needs_the_same_gain(field, value, base, tmp_path):
     from agents.engines.common import check_init_from_layout
 
     src = tmp_path / "src"
     os.makedirs(src)
     with open(src / "config.json", "w") as fh:
-        json.dump(TrainConfig(neighbour_obs_gain=0.3, **L2).to_json(), fh)
-    with pytest.raises(ValueError, match="--neighbour-obs-gain 0.3, this run has --neighbour-obs-gain 1"):
-        check_init_from_layout(TrainConfig(init_from=str(src), **L2))
+        json.dump(TrainConfig(**{field: value}, **base).to_json(), fh)
+    check_init_from_layout(TrainConfig(**{field: value}, init_from=str(src), **base))
+    flag = "--" + field.replace("_", "-")
+    with pytest.raises(ValueError, match=f"{flag} {value:g}, this run has {flag} 1"):
+        check_init_from_layout(TrainConfig(init_from=str(src), **base))
