@@ -162,8 +162,8 @@ class TrainingReward(VecEnvWrapper):
 
 
 ERROR_DIMS = (0, 1)
-NEIGHBOUR_START = NB0  # the first entry of layout 2's neighbour block
 """e_x, e_y: the first two entries of every observation layout (auvform_env.observe)"""
+NEIGHBOUR_START = NB0  # the first entry of layout 2's neighbour block
 
 
 class GainVecNormalize(VecNormalize):
