@@ -46,6 +46,9 @@ MAX_ARRAY_BYTES = 32 * 2**20
 MAX_META_BYTES = 2**20
 """bound on the JSON metadata record"""
 MAX_HIDDEN_LAYERS = 64
+POLICY_INPUTS = ("observed", "estimated")
+"""what a policy's network was trained on (meta ``policy_input``): the env's observation, or under sensing the
+three-input law's leader estimate (:func:`estimated_input`; ``auvform train --policy-input estimated``)"""
 _FIXED = ("W_out", "b_out", "obs_mean", "obs_var", "obs_clip", "obs_eps", "meta")
 
 
@@ -163,6 +166,11 @@ def validate_meta(meta, where: str = "policy") -> dict:
     if meta.get("residual", False) and not meta.get("residual_scale", 0.0) > 0:
         raise ValueError(f"{where}: meta residual_scale must be > 0 for a residual policy, got "
                          f"{meta.get('residual_scale')!r}")  # fmt: skip
+    if meta.get("policy_input", "observed") not in POLICY_INPUTS:
+        raise ValueError(f"{where}: meta policy_input must be one of {POLICY_INPUTS}, got {meta.get('policy_input')!r}")
+    if meta.get("policy_input") == "estimated" and meta.get("obs_layout_version") != 2:
+        raise ValueError(f"{where}: meta policy_input 'estimated' needs obs_layout_version 2, got "
+                         f"{meta.get('obs_layout_version')!r}")  # fmt: skip
     rep = meta.get("action_repeat", 1)
     if not (isinstance(rep, int) and not isinstance(rep, bool) and rep >= 1):
         raise ValueError(f"{where}: meta action_repeat must be an int >= 1, got {rep!r}")
@@ -274,6 +282,20 @@ def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
     return np.clip(base + corr, -1.0, 1.0).astype(np.float32)
 
 
+def estimated_input(obs, est, net_layout) -> np.ndarray:
+    """The network input of observations ``obs`` (M, >= 19, layout 2) read through the leader estimate ``est``
+    (:class:`~baselines.estimators.Estimate` of the same rows): layout 1's 15 entries of the estimated leader
+    (:func:`~baselines.estimators.estimated_observation`), then for a layout-2 network ideal sensing's ages and
+    validity flags (0, 0, 1, 1) and ``obs``'s neighbour block as it is; ``net_layout.dim`` entries, float32."""
+    from baselines.estimators import estimated_observation
+
+    x = np.array(obs[:, : net_layout.dim], dtype=np.float32)
+    x[:, :15] = estimated_observation(obs, est)
+    if net_layout.version == 2:
+        x[:, 15:19] = (0.0, 0.0, 1.0, 1.0)
+    return x
+
+
 def _layout_of_width(dim: int):
     """The layout whose observation has ``dim`` entries: 15 is layout 1, 19 + 6 K layout 2 with K neighbours."""
     from auvform_env.perceive import NB0, NBW, ObsLayout
@@ -383,7 +405,8 @@ class NumpyPolicy:
         self.layout = policy_layout(meta, where)  # what the policy reads from the env
         self.net_layout = self.layout  # what its network reads (the file's); another only under estimating()
         self.sensing = policy_sensing(meta, where)
-        self.estimated = False  # estimating(): the network reads the leader estimate, not the sensed values
+        self.estimated = False  # under sensing the network reads the leader estimate, not the sensed values
+        self.trained_input = meta.get("policy_input", "observed")  # POLICY_INPUTS: what it was trained on
         self._estimator = None
         self.weights = [(np.asarray(arrays[f"W{k}"], float), np.asarray(arrays[f"b{k}"], float))
                         for k in range(n_hidden)]  # fmt: skip
@@ -486,11 +509,24 @@ class NumpyPolicy:
 
     def bind(self, config) -> NumpyPolicy:
         """Run in ``config``'s env: a residual policy's Lyapunov part gets that env's config (its sensing: the
-        estimator must know what the env measures). Call :meth:`check_compatible` first."""
+        estimator must know what the env measures). A policy trained on the estimate (meta ``policy_input``
+        "estimated") reads it again under any sensing but ideal. Call :meth:`check_compatible` first."""
         self.config = config
+        self.estimated, self._estimator = False, None
         if self.residual:
             self._set_baseline(config)
+        if self.trained_input == "estimated" and config.sensing.mode != "ideal":
+            self._read_estimate(config)
         return self
+
+    def _read_estimate(self, config) -> None:
+        """Feed the network the leader estimate from now on (a residual's law holds the estimator)."""
+        self.estimated = True
+        if not self.residual:
+            from auvform_env.params import Gains
+            from baselines.estimators import LeaderEstimator
+
+            self._estimator = LeaderEstimator(config.control_dt, Gains().a, config.sensing.scanner_on)
 
     def estimating(self, config) -> NumpyPolicy:
         """Run this policy, trained under ideal sensing, in ``config``'s env under another sensing, on the
@@ -519,25 +555,12 @@ class NumpyPolicy:
         cfg = dataclasses.replace(config, obs_layout=2, n_neighbours=self.layout.n_neighbours)
         self.check_compatible(cfg, allow_sensing_mismatch=True)
         self.bind(cfg)
-        self.estimated = True
-        if not self.residual:
-            from auvform_env.params import Gains
-            from baselines.estimators import LeaderEstimator
-
-            self._estimator = LeaderEstimator(cfg.control_dt, Gains().a, cfg.sensing.scanner_on)
+        self._read_estimate(cfg)
         return self
 
     def _network_input(self, obs, est):
         """The network's observation: ``obs`` itself, or under :meth:`estimating` the estimated one."""
-        if not self.estimated:
-            return obs
-        from baselines.estimators import estimated_observation
-
-        x = obs[:, : self.net_layout.dim].copy()
-        x[:, :15] = estimated_observation(obs, est)
-        if self.net_layout.version == 2:
-            x[:, 15:19] = (0.0, 0.0, 1.0, 1.0)  # ideal sensing's ages and validity flags
-        return x
+        return estimated_input(obs, est, self.net_layout) if self.estimated else obs
 
     def reset(self, seed=None):
         self._held = None
@@ -589,4 +612,5 @@ class NumpyPolicy:
                 f"residual={self.residual}, scale={self.residual_scale})")  # fmt: skip
 
 
-__all__ = ["export_policy", "NumpyPolicy", "FORMAT", "validate_meta", "validate_arrays"]
+__all__ = ["export_policy", "NumpyPolicy", "FORMAT", "validate_meta", "validate_arrays", "estimated_input",
+           "POLICY_INPUTS"]  # fmt: skip

@@ -97,6 +97,11 @@ class TrainConfig:
     sensing: str = "ideal"
     """what the followers sense of the leader: ideal, scanner, acoustic or scanner+acoustic (auvform_env.sensing,
     default parameters; the Python API also takes a dict of SensingSpec options)"""
+    policy_input: str = "observed"
+    """sb3 only: what the network reads. 'observed': the env's observation. 'estimated' (layout 2, sensing other
+    than ideal): the three-input law's leader estimate (baselines.estimators; agents.policy.estimated_input), so
+    that learning starts from what the law knows and can correct its lag; the policy file records it and every
+    evaluation under sensing feeds it the estimate again"""
     safety_filter: str = "none"
     """'none' or 'cbf': train under the env's CBF safety filter (auvform_env.safety; velocity mode), so the
     policy learns with the filter in the loop; evaluate it as NAME+cbf"""
@@ -275,6 +280,14 @@ class TrainConfig:
             raise ValueError(f"error_obs_gain must be a finite number in (0, 1e3], got {g!r}")
         if g != 1 and self.engine != "sb3":
             raise ValueError(f"error_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
+        if self.policy_input not in ("observed", "estimated"):
+            raise ValueError(f"policy_input must be one of observed, estimated, got {self.policy_input!r}")
+        if self.policy_input == "estimated":
+            mode = self.sensing if isinstance(self.sensing, str) else self.env_config().sensing.mode
+            if mode == "ideal" or self.obs_layout != 2 or self.engine != "sb3":
+                raise ValueError(f"policy_input='estimated' needs sensing other than ideal, obs_layout=2 and the sb3 "
+                                 f"engine, got sensing {mode!r}, obs_layout={self.obs_layout}, "
+                                 f"engine={self.engine!r}")  # fmt: skip
         g = self.neighbour_obs_gain
         if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
             raise ValueError(f"neighbour_obs_gain must be a finite number in (0, 1e3], got {g!r}")

@@ -178,7 +178,8 @@ def policy_meta(cfg, num_timesteps: int, wall_s: float) -> dict:
     return {"train_config": cfg.to_json(), "num_timesteps": int(num_timesteps), "wall_s": float(wall_s),
             "action_mode": cfg.action_mode, "control_dt": ec.control_dt, "env_substeps": ec.substeps,
             "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0,
-            "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0}  # fmt: skip
+            "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0,
+            "policy_input": getattr(cfg, "policy_input", "observed")}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- interruption

@@ -3,8 +3,11 @@
 Every follower of every scenario is one SB3 environment (:class:`agents.sb3_vec.FormationVecEnv`, parameter
 sharing). The environment stack (:func:`build_env`)::
 
-    FormationVecEnv -> [AbsErrorReward] -> [ResidualVecEnv] -> [RepeatVecEnv] -> [the algorithm's wrapper] -> VecMonitor
-        -> TrainingReward -> VecNormalize
+    FormationVecEnv -> [AbsErrorReward] -> [ResidualVecEnv | EstimatedInput] -> [RepeatVecEnv]
+        -> [the algorithm's wrapper] -> VecMonitor -> TrainingReward -> VecNormalize
+
+(:class:`EstimatedInput` with ``policy_input="estimated"``: the network reads the law's leader estimate, and a
+residual is composed there from the same estimate.)
 
 Residual mode: the policy's action is a bounded correction of the three-input Lyapunov law,
 ``action = clip(lyapunov_3in(obs) + residual_scale * policy_action, -1, 1)``, the baseline computed from the raw
@@ -21,6 +24,7 @@ complete, trained-on rollout, so that a resumed run ends with the step count of 
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import os
@@ -46,7 +50,7 @@ from agents.engines.common import (
     resumed_config,
     signals_to,
 )
-from agents.policy import NumpyPolicy, export_policy, residual_action
+from agents.policy import NumpyPolicy, estimated_input, export_policy, residual_action
 from agents.progress import StatusLine, shows_bar
 from agents.sb3_vec import FormationVecEnv
 from auvform_env.perceive import NB0
@@ -82,6 +86,50 @@ class ResidualVecEnv(VecEnvWrapper):
         obs, rew, done, infos = self.venv.step_wait()
         self._obs = obs  # after auto-reset: the new episode's first observation, as SB3 sees it
         return obs, rew, done, infos
+
+
+class EstimatedInput(VecEnvWrapper):
+    """The network reads the three-input law's leader estimate (:attr:`TrainConfig.policy_input` "estimated"):
+    every control period the law's estimator (:class:`baselines.brains.LyapunovFollower`, layout 2 under
+    sensing) runs on the raw observation and :func:`agents.policy.estimated_input` is what goes up, terminal
+    observations included; a follower with no leader pose yet gets the zero action. With ``residual`` =
+    (scale, gate_m) it also makes the residual action from the same estimate (in place of
+    :class:`ResidualVecEnv`), exactly as :class:`~agents.policy.NumpyPolicy` does at evaluation."""
+
+    def __init__(self, venv, env_config, residual=None):
+        from baselines.brains import LyapunovFollower
+
+        super().__init__(venv)
+        self.law = LyapunovFollower("three-input", config=env_config)
+        self.layout = env_config.layout
+        self.residual = residual
+        self._base = self._est = self._x = None
+
+    def _read(self, raw):
+        self._base, self._est = self.law.act_and_estimate(raw)
+        self._x = estimated_input(raw, self._est, self.layout)
+        return self._x
+
+    def reset(self):
+        self.law.reset()
+        return self._read(self.venv.reset())
+
+    def step_async(self, actions):
+        a = np.asarray(actions, dtype=np.float32)
+        if self.residual is not None:
+            a = residual_action(self._base, a, self.residual[0], self._x, self.residual[1])
+        self.venv.step_async(np.where(self._est.hold[:, None], 0.0, a).astype(np.float32))
+
+    def step_wait(self):
+        raw, rew, done, infos = self.venv.step_wait()
+        ended = [i for i, info in enumerate(infos) if "terminal_observation" in info]
+        if ended:  # the final observations, through a copy of the estimator (its rows go on into the new episode)
+            final = raw.copy()
+            final[ended] = [infos[i]["terminal_observation"] for i in ended]
+            x = estimated_input(final, copy.deepcopy(self.law._estimator)(np.asarray(final, float)), self.layout)
+            for i in ended:
+                infos[i]["terminal_observation"] = x[i]
+        return self._read(raw), rew, done, infos
 
 
 class AbsErrorReward(VecEnvWrapper):
@@ -235,7 +283,9 @@ def build_env(cfg, monitor_path: str | None = None, append_monitor: bool = False
     venv.seed(cfg.seed)
     if getattr(cfg, "abs_error_weight", 0.0) > 0:
         venv = AbsErrorReward(venv, cfg.abs_error_weight)
-    if cfg.residual:
+    if getattr(cfg, "policy_input", "observed") == "estimated":
+        venv = EstimatedInput(venv, ec, (cfg.residual_scale, cfg.residual_gate_m) if cfg.residual else None)
+    elif cfg.residual:
         venv = ResidualVecEnv(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
     if cfg.action_repeat > 1:
         venv = RepeatVecEnv(venv, cfg.action_repeat)
