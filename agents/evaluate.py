@@ -67,10 +67,11 @@ from auvform_env.metrics import trajectory_metrics
 from .results import ROW_FIELDS, read_rows, write_rows  # noqa: F401 - re-exported: the formats live in results
 from .usage import ArgumentParser, UserError, run_cli
 
-CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "ppo-f1", "residual", "residual-safe")
+CONTROLLERS = ("lyapunov", "lyapunov-3in", "ppo", "ppo-f1", "ppo-sensed", "residual", "residual-safe")
 POLICY_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "policies")
 SHIPPED = {"ppo": "ppo_{mode}.npz", "ppo-f1": "ppo_f1_{mode}.npz", "residual": "residual_{mode}.npz",
-           "residual-safe": "residual_safe_{mode}.npz"}  # trained under the CBF filter: run it as residual-safe+cbf
+           "residual-safe": "residual_safe_{mode}.npz",  # trained under the CBF filter: run it as residual-safe+cbf
+           "ppo-sensed": "ppo_sensed_{mode}.npz"}  # trained under scanner+acoustic on the leader estimate
 DEFAULT_SCENARIOS = "F1,disturbance,uncertainty"  # evaluate's --scenarios without --scenario-file
 
 
@@ -143,7 +144,7 @@ class Filtered:
 
 def make_controller(name: str, config, policy_dir: str | None = None, policy_input: str = "estimated"):
     """A follower brain by name: 'lyapunov' (paper law), 'lyapunov-3in', 'ppo', 'ppo-f1' (agents/recipes/ppo_f1.sh),
-    'residual', 'residual-safe' or 'NAME=FILE.npz'.
+    'ppo-sensed' (agents/recipes/ppo_sensed.sh), 'residual', 'residual-safe' or 'NAME=FILE.npz'.
 
     ``config``: the evaluation's EnvConfig (limits, action mode, sensing, layout); the Lyapunov brains get it
     as it is, a policy file its own layout and ``policy_input`` (:func:`load_policy`).

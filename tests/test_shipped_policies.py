@@ -34,3 +34,17 @@ def test_shipped_ppo_f1_meets_the_from_scratch_target():
     rows = evaluate(["ppo-f1"], ["F1"], [0, 1, 2], limits="realistic")
     assert all(not r["terminated_early"] for r in rows)
     assert max(r["steady_rms_m"] for r in rows) <= 0.05
+
+
+def test_shipped_ppo_sensed_reads_the_estimate_and_holds_its_figures():
+    """agents/recipes/ppo_sensed.sh's seed-0 policy, trained under scanner+acoustic on the leader estimate: it
+    reads the estimate again under that sensing, and keeps its stated steady RMS on F1 and F4 (seed 0, 0.5 m
+    start perturbation; docs/results/sensed/README.md: 0.145 and 0.380 m, the law 0.151 and 0.369 m)."""
+    from agents.evaluate import make_controller
+    from auvform_env.config import EnvConfig
+
+    pol = make_controller("ppo-sensed", EnvConfig(sensing="scanner+acoustic"))
+    assert pol.estimated and pol.trained_input == "estimated" and pol.layout.dim == 19
+    rows = evaluate(["ppo-sensed"], ["F1", "F4"], [0], sensing="scanner+acoustic", init_noise=0.5)
+    got = {r["scenario"]: r["steady_rms_m"] for r in rows if not r["terminated_early"]}
+    assert got["F1"] == pytest.approx(0.145, rel=TOLERANCE) and got["F4"] == pytest.approx(0.380, rel=TOLERANCE)
