@@ -403,7 +403,7 @@ class NumpyPolicy:
         n_hidden = validate_arrays(arrays, meta, where)
         self.meta = meta
         self.layout = policy_layout(meta, where)  # what the policy reads from the env
-        self.net_layout = self.layout  # what its network reads (the file's); another only under estimating()
+        self.net_layout = self.layout  # what its network reads (the file's); the env's differs under estimating()
         self.sensing = policy_sensing(meta, where)
         self.estimated = False  # under sensing the network reads the leader estimate, not the sensed values
         self.trained_input = meta.get("policy_input", "observed")  # POLICY_INPUTS: what it was trained on
@@ -559,7 +559,8 @@ class NumpyPolicy:
         return self
 
     def _network_input(self, obs, est):
-        """The network's observation: ``obs`` itself, or under :meth:`estimating` the estimated one."""
+        """The network's observation: ``obs`` itself, or when reading the estimate (:meth:`estimating`, a policy
+        trained on it) :func:`estimated_input`."""
         return estimated_input(obs, est, self.net_layout) if self.estimated else obs
 
     def reset(self, seed=None):
