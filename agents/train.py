@@ -275,11 +275,15 @@ class TrainConfig:
             if self.engine != "sb3":
                 raise ValueError(f"learning_rate_final is implemented by the sb3 engine only, "
                                  f"got engine={self.engine!r}")  # fmt: skip
-        g = self.error_obs_gain
-        if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
-            raise ValueError(f"error_obs_gain must be a finite number in (0, 1e3], got {g!r}")
-        if g != 1 and self.engine != "sb3":
-            raise ValueError(f"error_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
+        for name in ("error_obs_gain", "neighbour_obs_gain"):  # observation gains of the sb3 engine's VecNormalize
+            g = getattr(self, name)
+            if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
+                raise ValueError(f"{name} must be a finite number in (0, 1e3], got {g!r}")
+            if g != 1 and self.engine != "sb3":
+                raise ValueError(f"{name} is implemented by the sb3 engine only, got engine={self.engine!r}")
+        if self.neighbour_obs_gain != 1 and not (self.obs_layout == 2 and self.n_neighbours >= 1):
+            raise ValueError(f"neighbour_obs_gain needs obs_layout=2 with n_neighbours >= 1 (a neighbour block), "
+                             f"got obs_layout={self.obs_layout}, n_neighbours={self.n_neighbours}")  # fmt: skip
         if self.policy_input not in ("observed", "estimated"):
             raise ValueError(f"policy_input must be one of observed, estimated, got {self.policy_input!r}")
         if self.policy_input == "estimated":
@@ -288,14 +292,6 @@ class TrainConfig:
                 raise ValueError(f"policy_input='estimated' needs sensing other than ideal, obs_layout=2 and the sb3 "
                                  f"engine, got sensing {mode!r}, obs_layout={self.obs_layout}, "
                                  f"engine={self.engine!r}")  # fmt: skip
-        g = self.neighbour_obs_gain
-        if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0 < g <= 1e3):
-            raise ValueError(f"neighbour_obs_gain must be a finite number in (0, 1e3], got {g!r}")
-        if g != 1 and self.engine != "sb3":
-            raise ValueError(f"neighbour_obs_gain is implemented by the sb3 engine only, got engine={self.engine!r}")
-        if g != 1 and not (self.obs_layout == 2 and self.n_neighbours >= 1):
-            raise ValueError(f"neighbour_obs_gain needs obs_layout=2 with n_neighbours >= 1 (a neighbour block), "
-                             f"got obs_layout={self.obs_layout}, n_neighbours={self.n_neighbours}")  # fmt: skip
         w = self.abs_error_weight
         if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 1e6):
             raise ValueError(f"abs_error_weight must be a finite number in [0, 1e6], got {w!r}")
