@@ -512,6 +512,7 @@ class NumpyPolicy:
         estimator must know what the env measures). A policy trained on the estimate (meta ``policy_input``
         "estimated") reads it again under any sensing but ideal. Call :meth:`check_compatible` first."""
         self.config = config
+        self.layout = self.net_layout  # a policy bound again after estimating() reads its own layout again
         self.estimated, self._estimator = False, None
         if self.residual:
             self._set_baseline(config)
@@ -551,10 +552,11 @@ class NumpyPolicy:
                              f"env with sensing; trained under {self.sensing.mode!r}, "
                              f"env {config.sensing.mode!r}")  # fmt: skip
         net = self.net_layout
-        self.layout = ObsLayout(2, net.n_neighbours if net.version == 2 else config.n_neighbours)
-        cfg = dataclasses.replace(config, obs_layout=2, n_neighbours=self.layout.n_neighbours)
-        self.check_compatible(cfg, allow_sensing_mismatch=True)
+        lay = ObsLayout(2, net.n_neighbours if net.version == 2 else config.n_neighbours)
+        cfg = dataclasses.replace(config, obs_layout=2, n_neighbours=lay.n_neighbours)
         self.bind(cfg)
+        self.layout = lay
+        self.check_compatible(cfg, allow_sensing_mismatch=True)
         self._read_estimate(cfg)
         return self
 

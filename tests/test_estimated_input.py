@@ -100,6 +100,19 @@ def test_estimating_refuses_what_it_cannot_do(tmp_path):
         make_controller("residual", EnvConfig(sensing="scanner"), policy_input="")
 
 
+def test_bound_again_after_estimating_it_reads_its_own_layout():
+    pol = load_policy(RESIDUAL, EnvConfig(sensing="scanner"))
+    assert pol.estimated and pol.layout == ObsLayout(2, 3)
+    ideal = EnvConfig(obs_layout=1)
+    pol.bind(ideal)
+    assert not pol.estimated and pol.layout == ObsLayout(1, 0) and pol._estimator is None
+    fresh = load_policy(RESIDUAL, ideal)
+    obs = np.random.default_rng(2).uniform(-1, 1, (4, 15)).astype(np.float32)
+    pol.reset(0)
+    fresh.reset(0)
+    np.testing.assert_array_equal(pol.act(obs), fresh.act(obs))
+
+
 def test_raw_input_keeps_the_file_layout():
     pol = load_policy(RESIDUAL, EnvConfig(sensing="scanner"), policy_input="raw")
     assert not pol.estimated and pol.layout == ObsLayout(1, 0)
