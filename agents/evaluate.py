@@ -37,11 +37,12 @@ information's age and filtered from the scans, as layout 1's 15 entries, in a la
 for a layout-1 network), and a residual's law and network read the same estimate
 (:meth:`agents.policy.NumpyPolicy.estimating`). Its network never saw held poses and zero leader velocities,
 and on them the shipped residual is 2.5x worse than its own law (F1 under the scanner: 0.41 against 0.16 m;
-on the estimate 0.16 m). ``--policy-input raw`` feeds the sensed values as they are. Policies trained under
-a sensing read its observation as in training. Scores come from the true state, whatever the sensing. Rows
-record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``, ``n_neighbours``,
-``trained_sensing``, ``trained_sensing_options`` and ``policy_input`` ("estimated" or "observed" for a
-policy, "" for the Lyapunov brains; :data:`agents.results.ROW_FIELDS`).
+on the estimate 0.16 m). ``--policy-input raw`` feeds the sensed values as they are. A policy trained under
+a sensing reads what it was trained on: the observation, or the estimate if it was trained on that (``auvform
+train --policy-input estimated``, recorded in its file; e.g. ``ppo-sensed``). Scores come from the true state,
+whatever the sensing. Rows record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``,
+``n_neighbours``, ``trained_sensing``, ``trained_sensing_options`` and ``policy_input`` ("estimated" or
+"observed" for a policy, "" for the Lyapunov brains; :data:`agents.results.ROW_FIELDS`).
 
 User errors (bad seeds, unknown controllers or scenarios, an ``--out`` that is a file or not
 writable, a negative ``--init-noise``, a non-positive ``--duration``, an unknown ``--sensing``, a bad
