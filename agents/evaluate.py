@@ -516,7 +516,6 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
     Returns ``rows`` or, with ``keep_trajectories``, ``(rows, {(controller, scenario, seed): Trajectory})``.
     """
     from auvform_env.config import EnvConfig
-    from auvform_env.sensing import SensingSpec
 
     from .results import episode_path, save_episode
     from .sensing_options import options_text
@@ -534,27 +533,20 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                     obs_layout=obs_layout)  # fmt: skip
     spec = cfg.sensing
     brains, specs = build_controllers(controllers, cfg, policy_dir, policy_input)
-    env_of = {}  # label -> (layout, what it was trained under or None)
-    for label, brain in brains:
-        trained = getattr(brain, "sensing", None)
-        env_of[label] = (controller_layout(brain, cfg.obs_layout, cfg.n_neighbours),
-                         trained if isinstance(trained, SensingSpec) else None)  # fmt: skip
+    env_of = {label: _reads(brain, cfg) for label, brain in brains}  # label -> (layout, its row fields)
     sensed = {"sensing": spec.mode, "sensing_options": options_text(spec)}
     rows, trajs = [], {}
     for sp in specs_:
         for seed in seeds:
             scen = episode_scenario(sp, seed, limits, init_noise, duration)
             for label, brain in brains:
-                lay, trained = env_of[label]
+                lay, reads = env_of[label]
                 t0 = time.perf_counter()
                 traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label,
                                        obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=spec,
                                        filter_neighbours=cfg.n_neighbours or 3)  # fmt: skip
                 row = {"controller": label, "scenario": sp.label, "seed": seed, "limits": sp.limits,
-                       "action_mode": action_mode, **sensed, "obs_layout": lay.version,
-                       "n_neighbours": lay.n_neighbours, "trained_sensing": trained.mode if trained else "",
-                       "trained_sensing_options": options_text(trained) if trained else "",
-                       "policy_input": _input_of(brain),
+                       "action_mode": action_mode, **sensed, **reads,
                        "init_noise": float(init_noise), "duration_s": ep["duration_s"],
                        **score_trajectory(traj, ep), "wall_s": round(time.perf_counter() - t0, 3)}  # fmt: skip
                 rows.append(row)
@@ -578,6 +570,22 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
         with open(os.path.join(out_dir, "eval_meta.json"), "w") as fh:
             json.dump(meta, fh, indent=2)
     return (rows, trajs) if keep_trajectories else rows
+
+
+def _reads(brain, cfg):
+    """(layout, row fields) of what ``brain`` reads in the evaluation ``cfg``: its observation layout, the sensing
+    a policy was trained under and its input (:func:`_input_of`), the same for every episode."""
+    from auvform_env.sensing import SensingSpec
+
+    from .sensing_options import options_text
+
+    lay = controller_layout(brain, cfg.obs_layout, cfg.n_neighbours)
+    trained = getattr(brain, "sensing", None)
+    trained = trained if isinstance(trained, SensingSpec) else None
+    return lay, {"obs_layout": lay.version, "n_neighbours": lay.n_neighbours,
+                 "trained_sensing": trained.mode if trained else "",
+                 "trained_sensing_options": options_text(trained) if trained else "",
+                 "policy_input": _input_of(brain)}  # fmt: skip
 
 
 def _input_of(brain) -> str:

@@ -268,6 +268,13 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        self._check_training_options()
+
+    def _check_training_options(self) -> None:
+        """The options that shape what the network learns from (the schedule, the observation gains and input,
+        the reward term), most of them the sb3 engine's only."""
+        from agents.policy import POLICY_INPUTS
+
         v = self.learning_rate_final
         if v is not None:
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
@@ -284,8 +291,8 @@ class TrainConfig:
         if self.neighbour_obs_gain != 1 and not (self.obs_layout == 2 and self.n_neighbours >= 1):
             raise ValueError(f"neighbour_obs_gain needs obs_layout=2 with n_neighbours >= 1 (a neighbour block), "
                              f"got obs_layout={self.obs_layout}, n_neighbours={self.n_neighbours}")  # fmt: skip
-        if self.policy_input not in ("observed", "estimated"):
-            raise ValueError(f"policy_input must be one of observed, estimated, got {self.policy_input!r}")
+        if self.policy_input not in POLICY_INPUTS:
+            raise ValueError(f"policy_input must be one of {', '.join(POLICY_INPUTS)}, got {self.policy_input!r}")
         if self.policy_input == "estimated":
             mode = self.sensing if isinstance(self.sensing, str) else self.env_config().sensing.mode
             if mode == "ideal" or self.obs_layout != 2 or self.engine != "sb3":

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
 
-from agents.engines.sb3 import EstimatedInput  # noqa: E402
+from agents.engines.sb3 import LawVecEnv  # noqa: E402
 from agents.evaluate import evaluate, load_policy  # noqa: E402
 from agents.policy import NumpyPolicy, estimated_input, residual_action, validate_meta  # noqa: E402
 from agents.train import TrainConfig, build_env, train  # noqa: E402
@@ -39,7 +39,7 @@ def test_bad_policy_input_refused(bad, pattern):
 
 def _wrapper(cfg):
     venv = build_env(cfg)
-    while not isinstance(venv, EstimatedInput):
+    while not isinstance(venv, LawVecEnv):
         venv = venv.venv
     return venv
 

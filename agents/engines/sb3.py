@@ -3,15 +3,15 @@
 Every follower of every scenario is one SB3 environment (:class:`agents.sb3_vec.FormationVecEnv`, parameter
 sharing). The environment stack (:func:`build_env`)::
 
-    FormationVecEnv -> [AbsErrorReward] -> [ResidualVecEnv | EstimatedInput] -> [RepeatVecEnv]
-        -> [the algorithm's wrapper] -> VecMonitor -> TrainingReward -> VecNormalize
+    FormationVecEnv -> [AbsErrorReward] -> [LawVecEnv] -> [RepeatVecEnv] -> [the algorithm's wrapper]
+        -> VecMonitor -> TrainingReward -> VecNormalize
 
-(:class:`EstimatedInput` with ``policy_input="estimated"``: the network reads the law's leader estimate, and a
-residual is composed there from the same estimate.)
+(:class:`LawVecEnv` for a residual, or with ``policy_input="estimated"``: the network then reads the law's
+leader estimate, and a residual is composed from the same estimate.)
 
 Residual mode: the policy's action is a bounded correction of the three-input Lyapunov law,
 ``action = clip(lyapunov_3in(obs) + residual_scale * policy_action, -1, 1)``, the baseline computed from the raw
-(unnormalised) observation by :class:`ResidualVecEnv`, below VecNormalize. VecMonitor logs the env's own
+(unnormalised) observation by :class:`LawVecEnv`, below VecNormalize. VecMonitor logs the env's own
 reward; :class:`TrainingReward` is what PPO optimises.
 
 The run directory holds ``config.json``, TensorBoard logs (``tb_*``), ``monitor.csv`` (a resumed run appends to
@@ -61,53 +61,31 @@ CHECKPOINT_FILES = ("state.json", "model.zip", "vecnormalize.pkl")
 # ----------------------------------------------------------------------------- the environment stack
 
 
-class ResidualVecEnv(VecEnvWrapper):
-    """Action = :func:`agents.policy.residual_action` of the three-input Lyapunov law on the raw observation."""
+class LawVecEnv(VecEnvWrapper):
+    """The three-input Lyapunov law beside the network, on the raw (unnormalised) observation, for a residual
+    policy and/or a network that reads the law's leader estimate (:attr:`TrainConfig.policy_input` "estimated").
 
-    def __init__(self, venv, scale: float, env_config, gate_m: float = 0.0):
-        from baselines.brains import LyapunovFollower
+    Every control period the law (:class:`baselines.brains.LyapunovFollower`; under sensing on layout 2 its
+    estimator runs) reads the raw observation. With ``estimated``, :func:`agents.policy.estimated_input` is what
+    goes up, terminal observations included (through a copy of the estimator, whose rows go on into the new
+    episode), and a follower with no leader pose yet gets the zero action; otherwise the observation goes up as
+    it is. With ``residual`` = (scale, gate_m) the action is :func:`agents.policy.residual_action` of the law's
+    on that same input, exactly as :class:`~agents.policy.NumpyPolicy` composes it at evaluation.
+    """
 
-        super().__init__(venv)
-        self.scale = float(scale)
-        self.gate_m = float(gate_m)
-        self.baseline = LyapunovFollower("three-input", config=env_config)
-        self._obs = None
-
-    def reset(self):
-        self._obs = self.venv.reset()
-        self.baseline.reset()
-        return self._obs
-
-    def step_async(self, actions):
-        base = self.baseline.act(self._obs)
-        self.venv.step_async(residual_action(base, np.asarray(actions), self.scale, self._obs, self.gate_m))
-
-    def step_wait(self):
-        obs, rew, done, infos = self.venv.step_wait()
-        self._obs = obs  # after auto-reset: the new episode's first observation, as SB3 sees it
-        return obs, rew, done, infos
-
-
-class EstimatedInput(VecEnvWrapper):
-    """The network reads the three-input law's leader estimate (:attr:`TrainConfig.policy_input` "estimated"):
-    every control period the law's estimator (:class:`baselines.brains.LyapunovFollower`, layout 2 under
-    sensing) runs on the raw observation and :func:`agents.policy.estimated_input` is what goes up, terminal
-    observations included; a follower with no leader pose yet gets the zero action. With ``residual`` =
-    (scale, gate_m) it also makes the residual action from the same estimate (in place of
-    :class:`ResidualVecEnv`), exactly as :class:`~agents.policy.NumpyPolicy` does at evaluation."""
-
-    def __init__(self, venv, env_config, residual=None):
+    def __init__(self, venv, env_config, residual=None, estimated: bool = False):
         from baselines.brains import LyapunovFollower
 
         super().__init__(venv)
         self.law = LyapunovFollower("three-input", config=env_config)
         self.layout = env_config.layout
         self.residual = residual
+        self.estimated = bool(estimated)
         self._base = self._est = self._x = None
 
     def _read(self, raw):
         self._base, self._est = self.law.act_and_estimate(raw)
-        self._x = estimated_input(raw, self._est, self.layout)
+        self._x = estimated_input(raw, self._est, self.layout) if self.estimated else raw
         return self._x
 
     def reset(self):
@@ -115,15 +93,17 @@ class EstimatedInput(VecEnvWrapper):
         return self._read(self.venv.reset())
 
     def step_async(self, actions):
-        a = np.asarray(actions, dtype=np.float32)
+        a = np.asarray(actions)
         if self.residual is not None:
             a = residual_action(self._base, a, self.residual[0], self._x, self.residual[1])
-        self.venv.step_async(np.where(self._est.hold[:, None], 0.0, a).astype(np.float32))
+        if self.estimated:
+            a = np.where(self._est.hold[:, None], 0.0, a).astype(np.float32)
+        self.venv.step_async(a)
 
     def step_wait(self):
-        raw, rew, done, infos = self.venv.step_wait()
-        ended = [i for i, info in enumerate(infos) if "terminal_observation" in info]
-        if ended:  # the final observations, through a copy of the estimator (its rows go on into the new episode)
+        raw, rew, done, infos = self.venv.step_wait()  # after auto-reset: the new episode's first observation
+        ended = [i for i, info in enumerate(infos) if "terminal_observation" in info] if self.estimated else []
+        if ended:
             final = raw.copy()
             final[ended] = [infos[i]["terminal_observation"] for i in ended]
             x = estimated_input(final, copy.deepcopy(self.law._estimator)(np.asarray(final, float)), self.layout)
@@ -283,10 +263,9 @@ def build_env(cfg, monitor_path: str | None = None, append_monitor: bool = False
     venv.seed(cfg.seed)
     if getattr(cfg, "abs_error_weight", 0.0) > 0:
         venv = AbsErrorReward(venv, cfg.abs_error_weight)
-    if getattr(cfg, "policy_input", "observed") == "estimated":
-        venv = EstimatedInput(venv, ec, (cfg.residual_scale, cfg.residual_gate_m) if cfg.residual else None)
-    elif cfg.residual:
-        venv = ResidualVecEnv(venv, cfg.residual_scale, ec, cfg.residual_gate_m)
+    estimated = getattr(cfg, "policy_input", "observed") == "estimated"
+    if cfg.residual or estimated:
+        venv = LawVecEnv(venv, ec, (cfg.residual_scale, cfg.residual_gate_m) if cfg.residual else None, estimated)
     if cfg.action_repeat > 1:
         venv = RepeatVecEnv(venv, cfg.action_repeat)
     venv = VecMonitor(algorithms.get(cfg.algorithm).wrap(venv, ec))
