@@ -338,7 +338,7 @@ def true_errors(batch, b: int = 0) -> np.ndarray:
 
 def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
                 duration: float | None = None, name: str | None = None, obs_layout: int | None = None,
-                n_neighbours: int | None = None, sensing="ideal", filter_neighbours: int = 3):  # fmt: skip
+                n_neighbours: int | None = None, sensing="ideal"):  # fmt: skip
     """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
 
     The env: ``limits``, ``action_mode``, ``sensing`` and the observation layout ``obs_layout`` /
@@ -347,8 +347,7 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
     forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
     controller and are never read back. A controller with ``safety_filter = "cbf"`` (:class:`Filtered`) runs in
-    an env with the CBF filter on, which perceives ``filter_neighbours`` neighbours when the controller's own
-    layout has none.
+    an env with the CBF filter on, which perceives every other vehicle whatever the controller's layout holds.
     """
     from auvform_env.formation import formation_lyapunov
     from auvform_env.parallel_env import parallel_env
@@ -368,8 +367,6 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
     filt = getattr(controller, "safety_filter", "none")
     if filt != "none":
         opts["safety_filter"] = filt
-        if layout.version == 1:
-            opts["n_neighbours"] = int(filter_neighbours)
     if duration is not None and scenario == "random":
         opts["duration"] = float(duration)
     env = parallel_env(scenario, **opts)
@@ -543,8 +540,8 @@ def evaluate(controllers, scenarios, seeds, limits: str = "realistic", out_dir: 
                 lay, reads = env_of[label]
                 t0 = time.perf_counter()
                 traj, ep = run_episode(brain, scen, seed, sp.limits, action_mode, duration, name=label,
-                                       obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=spec,
-                                       filter_neighbours=cfg.n_neighbours or 3)  # fmt: skip
+                                       obs_layout=lay.version, n_neighbours=lay.n_neighbours,
+                                       sensing=spec)  # fmt: skip
                 row = {"controller": label, "scenario": sp.label, "seed": seed, "limits": sp.limits,
                        "action_mode": action_mode, **sensed, **reads,
                        "init_noise": float(init_noise), "duration_s": ep["duration_s"],

@@ -73,8 +73,8 @@ class EnvConfig:
         :class:`~auvform_env.sensing.SensingSpec` (:mod:`auvform_env.sensing`); stored as a SensingSpec.
         Its scanner's ``n_neighbours`` is set to this config's.
     safety_filter: ``"none"`` (default) or ``"cbf"``: every follower's velocity command passes through the
-        control-barrier-function filter of :mod:`auvform_env.safety` (velocity mode; needs n_neighbours >= 1;
-        works with either layout: the filter reads the perceived neighbour block itself).
+        control-barrier-function filter of :mod:`auvform_env.safety` (velocity mode; either layout and any
+        n_neighbours, 0 included: the filter perceives every other vehicle itself, whatever the observation holds).
     cbf: the filter's :class:`~auvform_env.safety.CBFParams` (or a dict of its fields).
     """
 
@@ -149,8 +149,6 @@ class EnvConfig:
         if self.safety_filter == "cbf" and self.action_mode != "velocity":
             raise ValueError("safety_filter='cbf' filters velocity commands: it needs action_mode='velocity', "
                              f"got {self.action_mode!r}")  # fmt: skip
-        if self.safety_filter == "cbf" and self.n_neighbours < 1:
-            raise ValueError("safety_filter='cbf' needs the neighbour block: n_neighbours must be >= 1, got 0")
         if isinstance(self.random, dict):
             object.__setattr__(self, "random", RandomSpec(**_known(self.random, RandomSpec, "random option")))
         if not isinstance(self.random, RandomSpec):

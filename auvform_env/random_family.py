@@ -91,6 +91,9 @@ SLOT_TRIES, PLACE_TRIES = 30, 100  # candidate slot layouts; candidate start pos
 
 FEASIBLE_SPEED_FRACTION = 0.9  # a slot may need at most this fraction of the surge limit (room to correct)
 SPEED_GRID_S = 0.1  # s: the path's u_d, r_d are sampled this often to bound a slot's speed
+# A disturbance may take at most this fraction of each axis's force limit: the formation itself needs up to
+# about half of them (params.LIMITS, "realistic": 1.0 of 2 kN surge, 0.5 of 1 kN sway, 0.24 of 0.5 kN m yaw)
+FEASIBLE_FORCE_FRACTION = 0.5
 
 
 @functools.cache
@@ -180,7 +183,10 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     Slots: the first of SLOT_TRIES uniform layouts (rho in rho_range, any bearing) that keeps
     min_slot_gap and, under speed limits, is flyable, else rings (_ring_slots). Flyable (the feasibility
     rule): every slot's peak speed on the drawn path (:func:`slot_speed_max`) is at most
-    FEASIBLE_SPEED_FRACTION of the surge limit of ``limits``; with ``limits="none"`` every layout is. Slots
+    FEASIBLE_SPEED_FRACTION of the surge limit of ``limits``; with ``limits="none"`` every layout is. A
+    disturbance window's force is drawn per axis within +-disturbance_max and, under force limits, within
+    +-FEASIBLE_FORCE_FRACTION of that axis's limit: a larger one cannot be rejected (it acts on the leader too,
+    which it spins or pushes off its path, slots and all). Slots
     keep max(min_slot_gap, ``safety_gap``) apart (the env passes its safety radius, plus the CBF margin when
     the filter is on): a layout whose slots are closer than the safety radius is a collision by design.
     Followers start a uniform offset_range distance from
@@ -217,7 +223,8 @@ def random_scenario(rng: np.random.Generator, spec: RandomSpec, limits: str = "n
     if rng.random() < spec.disturbance_prob:
         t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
         t1 = _on_grid(t0 + rng.uniform(1.0, 5.0))
-        dist = (Disturbance(t0, t1, tuple(rng.uniform(-1, 1, 3) * spec.disturbance_max)),)
+        force = rng.uniform(-1, 1, 3) * _disturbance_bound(float(spec.disturbance_max), limits)
+        dist = (Disturbance(t0, t1, tuple(force.tolist())),)
     pch = ()
     if rng.random() < spec.mass_change_prob:
         t0 = _on_grid(rng.uniform(0.2, 0.8) * spec.duration)
@@ -242,6 +249,16 @@ def _surge_limit(limits: str) -> float:
     from .params import get_limits
 
     return float(get_limits(limits).speed_array()[0]) if limits else math.inf
+
+
+@functools.cache
+def _disturbance_bound(disturbance_max: float, limits: str) -> np.ndarray:
+    """Per-axis bound (N, N, N m) of a drawn disturbance: ``disturbance_max``, and under force limits at most
+    FEASIBLE_FORCE_FRACTION of each (the feasibility rule, :func:`random_scenario`)."""
+    from .params import get_limits
+
+    force_max = get_limits(limits).force_array() if limits else np.full(3, np.inf)
+    return np.minimum(disturbance_max, FEASIBLE_FORCE_FRACTION * force_max)
 
 
 @functools.cache

@@ -124,6 +124,31 @@ def test_random_layouts_are_flyable_under_realistic_limits(n):
         assert max(free) > FEASIBLE_SPEED_FRACTION * 3.5  # the unfiltered family does draw unflyable layouts
 
 
+def test_random_disturbances_are_rejectable_under_realistic_limits():
+    """The feasibility rule on forces: under the realistic limits a drawn disturbance takes at most half of each
+    axis's force limit (2000 N, 1000 N, 500 N m), and reaches that bound; without limits the draws span the spec's
+    +-1500 N on every axis. The rule rescales the draw only: the same generator gives the same slots, windows and
+    starts, and the same force up to the per-axis factor."""
+    from auvform_env.random_family import FEASIBLE_FORCE_FRACTION
+
+    spec = RandomSpec(n_followers=3, disturbance_prob=1.0, current_max=0.0)
+    bound = FEASIBLE_FORCE_FRACTION * np.array([2000.0, 1000.0, 500.0])
+    real = [random_scenario(np.random.default_rng(s), spec, "realistic") for s in range(200)]
+    free = [random_scenario(np.random.default_rng(s), spec, "none") for s in range(200)]
+    f_real = np.array([s.disturbances[0].force for s in real])
+    f_free = np.array([s.disturbances[0].force for s in free])
+    assert np.all(np.abs(f_real) <= bound + 1e-9)
+    assert np.all(np.abs(f_real).max(axis=0) > 0.95 * bound)
+    assert np.all(np.abs(f_free).max(axis=0) > 1400.0)
+    same_layout = [a.slots == b.slots for a, b in zip(real, free)]
+    assert sum(same_layout) > 100
+    for ok, a, b, fa, fb in zip(same_layout, real, free, f_real, f_free):
+        if ok:  # the speed rule kept this layout: the same window and starts, the force rescaled per axis
+            assert (a.disturbances[0].t0, a.disturbances[0].t1) == (b.disturbances[0].t0, b.disturbances[0].t1)
+            assert a.followers0 == b.followers0
+            assert np.allclose(fa, fb * np.minimum(1.0, bound / 1500.0), rtol=1e-12, atol=0.0)
+
+
 def test_slot_speed_formula_against_finite_differences():
     """slot_speed_max (Eq. 19 differentiated) against the finite-difference speed of the slot point of a leader
     moving exactly on the path."""
@@ -151,3 +176,26 @@ def test_batch_cost_shape_and_default_end_unchanged():
     assert info["cost"].shape == (3, 4) and info["min_separation"].shape == (3, 4)
     assert np.allclose(info["min_separation"].min(axis=1), b.min_sep)
     assert not term.any()
+
+
+@pytest.mark.parametrize("sensing", ["ideal", "scanner"])
+def test_filter_needs_no_neighbour_slots_in_the_observation(sensing):
+    """The filter perceives every other vehicle itself: an observation without neighbour slots (layout 2 with
+    K = 0, layout 1) flies exactly the filtered trajectory of one with K = 3 under the same commands, and the
+    filter does act in it."""
+    rng = np.random.default_rng(3)
+    acts = rng.uniform(-1, 1, size=(150, 2, 4, 3))
+    ys, active = [], []
+    for layout, k in ((2, 3), (2, 0), (1, 0)):
+        b = FormationBatch(EnvConfig(scenario="F2-1", safety_filter="cbf", obs_layout=layout, n_neighbours=k,
+                                     sensing=sensing), 2)  # fmt: skip
+        obs = b.reset(seed=5)
+        assert obs.shape[-1] == b.layout.dim
+        hits = 0
+        for a in acts:
+            _, _, _, _, info = b.step(a)
+            hits += int(info["filter_active"].sum())
+        ys.append(b.y.copy())
+        active.append(hits)
+    assert active[0] > 0 and active[0] == active[1] == active[2]
+    assert np.array_equal(ys[0], ys[1]) and np.array_equal(ys[0], ys[2])
