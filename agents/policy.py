@@ -49,6 +49,11 @@ MAX_HIDDEN_LAYERS = 64
 POLICY_INPUTS = ("observed", "estimated")
 """what a policy's network was trained on (meta ``policy_input``): the env's observation, or under sensing the
 three-input law's leader estimate (:func:`estimated_input`; ``auvform train --policy-input estimated``)"""
+POLICY_NEIGHBOURS = ("all", "followers")
+"""what a layout-2 network's neighbour block holds (meta ``neighbours``): the env's K nearest vehicles as they are
+(``"all"``, the default), or the other followers only (``"followers"``,
+:func:`auvform_env.perceive.followers_only`): the policy then runs in an env of K + 1 slots and its network reads
+the K nearest followers (``auvform train --neighbours followers``)"""
 _FIXED = ("W_out", "b_out", "obs_mean", "obs_var", "obs_clip", "obs_eps", "meta")
 
 
@@ -168,6 +173,12 @@ def validate_meta(meta, where: str = "policy") -> dict:
                          f"{meta.get('residual_scale')!r}")  # fmt: skip
     if meta.get("policy_input", "observed") not in POLICY_INPUTS:
         raise ValueError(f"{where}: meta policy_input must be one of {POLICY_INPUTS}, got {meta.get('policy_input')!r}")
+    nbs = meta.get("neighbours", "all")
+    if nbs not in POLICY_NEIGHBOURS:
+        raise ValueError(f"{where}: meta neighbours must be one of {POLICY_NEIGHBOURS}, got {nbs!r}")
+    if nbs == "followers" and not (meta.get("obs_layout_version") == 2 and meta.get("n_neighbours", 0) >= 1):
+        raise ValueError(f"{where}: meta neighbours 'followers' needs obs_layout_version 2 with n_neighbours >= 1, "
+                         f"got {meta.get('obs_layout_version')!r} with {meta.get('n_neighbours')!r}")  # fmt: skip
     if meta.get("policy_input") == "estimated" and meta.get("obs_layout_version") != 2:
         raise ValueError(f"{where}: meta policy_input 'estimated' needs obs_layout_version 2, got "
                          f"{meta.get('obs_layout_version')!r}")  # fmt: skip
@@ -402,8 +413,9 @@ class NumpyPolicy:
         validate_meta(meta, where)
         n_hidden = validate_arrays(arrays, meta, where)
         self.meta = meta
-        self.layout = policy_layout(meta, where)  # what the policy reads from the env
-        self.net_layout = self.layout  # what its network reads (the file's); the env's differs under estimating()
+        self.net_layout = policy_layout(meta, where)  # what its network reads (the file's)
+        self.followers_only = meta.get("neighbours", "all") == "followers"  # POLICY_NEIGHBOURS
+        self.layout = self._env_layout()  # what the policy reads from the env; estimating() may change it
         self.sensing = policy_sensing(meta, where)
         self.estimated = False  # under sensing the network reads the leader estimate, not the sensed values
         self.trained_input = meta.get("policy_input", "observed")  # POLICY_INPUTS: what it was trained on
@@ -434,6 +446,18 @@ class NumpyPolicy:
             self._set_baseline(EnvConfig(action_mode=self.action_mode, control_dt=self.control_dt,
                                          obs_layout=self.layout.version, n_neighbours=self.layout.n_neighbours,
                                          sensing=self.sensing))  # fmt: skip
+
+    def _env_layout(self, n_neighbours: int | None = None):
+        """The env layout this policy reads: the network's, or with a followers-only block one slot more (the
+        leader's, dropped before the network; :func:`auvform_env.perceive.followers_only`). ``n_neighbours``:
+        the network's slots (default the file's)."""
+        from auvform_env.perceive import ObsLayout
+
+        net = self.net_layout
+        if net.version == 1 and n_neighbours is None:
+            return net
+        k = net.n_neighbours if n_neighbours is None else n_neighbours
+        return ObsLayout(2, k + 1 if self.followers_only else k)
 
     def _set_baseline(self, config) -> None:
         from baselines.brains import LyapunovFollower
@@ -512,7 +536,7 @@ class NumpyPolicy:
         estimator must know what the env measures). A policy trained on the estimate (meta ``policy_input``
         "estimated") reads it again under any sensing but ideal. Call :meth:`check_compatible` first."""
         self.config = config
-        self.layout = self.net_layout  # a policy bound again after estimating() reads its own layout again
+        self.layout = self._env_layout()  # a policy bound again after estimating() reads its own layout again
         self.estimated, self._estimator = False, None
         if self.residual:
             self._set_baseline(config)
@@ -545,14 +569,12 @@ class NumpyPolicy:
         """
         import dataclasses
 
-        from auvform_env.perceive import ObsLayout
-
         if self.sensing.mode != "ideal" or config.sensing.mode == "ideal":
             raise ValueError(f"policy {self.name!r}: estimating() runs a policy trained under ideal sensing in an "
                              f"env with sensing; trained under {self.sensing.mode!r}, "
                              f"env {config.sensing.mode!r}")  # fmt: skip
         net = self.net_layout
-        lay = ObsLayout(2, net.n_neighbours if net.version == 2 else config.n_neighbours)
+        lay = self._env_layout(None if net.version == 2 else config.n_neighbours)
         cfg = dataclasses.replace(config, obs_layout=2, n_neighbours=lay.n_neighbours)
         self.bind(cfg)
         self.layout = lay
@@ -561,8 +583,13 @@ class NumpyPolicy:
         return self
 
     def _network_input(self, obs, est):
-        """The network's observation: ``obs`` itself, or when reading the estimate (:meth:`estimating`, a policy
-        trained on it) :func:`estimated_input`."""
+        """The network's observation: ``obs`` itself; with a followers-only block (meta ``neighbours``)
+        :func:`auvform_env.perceive.followers_only` of it; and when reading the estimate (:meth:`estimating`, a
+        policy trained on it) :func:`estimated_input` of that."""
+        if self.followers_only:
+            from auvform_env.perceive import followers_only
+
+            obs = followers_only(obs, self.net_layout.n_neighbours)
         return estimated_input(obs, est, self.net_layout) if self.estimated else obs
 
     def reset(self, seed=None):
@@ -616,4 +643,4 @@ class NumpyPolicy:
 
 
 __all__ = ["export_policy", "NumpyPolicy", "FORMAT", "validate_meta", "validate_arrays", "estimated_input",
-           "POLICY_INPUTS"]  # fmt: skip
+           "POLICY_INPUTS", "POLICY_NEIGHBOURS"]  # fmt: skip

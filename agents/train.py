@@ -102,6 +102,11 @@ class TrainConfig:
     than ideal): the three-input law's leader estimate (baselines.estimators; agents.policy.estimated_input), so
     that learning starts from what the law knows and can correct its lag; the policy file records it and every
     evaluation under sensing feeds it the estimate again"""
+    neighbours: str = "all"
+    """sb3 only, layout 2 with n_neighbours >= 1: what the network's neighbour block holds. 'all': the env's K nearest
+    vehicles, the leader among them. 'followers': the K nearest other followers (the env perceives K + 1 and the
+    leader's entry is dropped, auvform_env.perceive.followers_only): the leader is in the error block already; the
+    policy file records it and every evaluation runs it so"""
     safety_filter: str = "none"
     """'none' or 'cbf': train under the env's CBF safety filter (auvform_env.safety; velocity mode), so the
     policy learns with the filter in the loop; evaluate it as NAME+cbf"""
@@ -273,7 +278,7 @@ class TrainConfig:
     def _check_training_options(self) -> None:
         """The options that shape what the network learns from (the schedule, the observation gains and input,
         the reward term), most of them the sb3 engine's only."""
-        from agents.policy import POLICY_INPUTS
+        from agents.policy import POLICY_INPUTS, POLICY_NEIGHBOURS
 
         v = self.learning_rate_final
         if v is not None:
@@ -299,6 +304,13 @@ class TrainConfig:
                 raise ValueError(f"policy_input='estimated' needs sensing other than ideal, obs_layout=2 and the sb3 "
                                  f"engine, got sensing {mode!r}, obs_layout={self.obs_layout}, "
                                  f"engine={self.engine!r}")  # fmt: skip
+        if self.neighbours not in POLICY_NEIGHBOURS:
+            raise ValueError(f"neighbours must be one of {', '.join(POLICY_NEIGHBOURS)}, got {self.neighbours!r}")
+        if self.neighbours == "followers" and not (self.obs_layout == 2 and self.n_neighbours >= 1
+                                                   and self.engine == "sb3" and self.algorithm == "ppo"):
+            raise ValueError(f"neighbours='followers' needs obs_layout=2 with n_neighbours >= 1, the sb3 engine and "
+                             f"algorithm ppo, got obs_layout={self.obs_layout}, n_neighbours={self.n_neighbours}, "
+                             f"engine={self.engine!r}, algorithm={self.algorithm!r}")  # fmt: skip
         w = self.abs_error_weight
         if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and 0 <= w <= 1e6):
             raise ValueError(f"abs_error_weight must be a finite number in [0, 1e6], got {w!r}")
@@ -321,7 +333,15 @@ class TrainConfig:
         return load_scenario(self.scenario_file)
 
     def env_config(self):
-        """The :class:`~auvform_env.config.EnvConfig` of the training environments."""
+        """The :class:`~auvform_env.config.EnvConfig` of the training environments (with ``neighbours="followers"``
+        one neighbour slot more than the network's, :meth:`network_config`)."""
+        return self._env_config(1 if self.neighbours == "followers" else 0)
+
+    def network_config(self):
+        """The env config whose observation layout is the network's input (the exported policy's)."""
+        return self._env_config(0)
+
+    def _env_config(self, extra_slots: int):
         from auvform_env.config import EnvConfig
         from auvform_env.random_family import RandomSpec
 
@@ -338,7 +358,8 @@ class TrainConfig:
             duration=self.duration,
             single=self.single,
             obs_layout=self.obs_layout,
-            n_neighbours=self.n_neighbours if self.obs_layout == 2 or self.safety_filter == "none" else 3,
+            n_neighbours=(self.n_neighbours + extra_slots if self.obs_layout == 2 or self.safety_filter == "none"
+                          else 3),
             sensing=self.sensing,
             safety_filter=self.safety_filter,
             **kw,

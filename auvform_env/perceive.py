@@ -496,6 +496,34 @@ def _perceive_envs(i0, i1, y, t, slots, a, finite, hcs, reset, envs, mode, sense
                     ob[q] = min(max(ob[q], lo[q]), hi[q])
 
 
+def followers_only(obs, n_out: int) -> np.ndarray:
+    """Layout-2 observations (M, 19 + 6 K) without the leader's neighbour entry: (M, 19 + 6 ``n_out``).
+
+    The neighbour block keeps the valid entries of other followers in their order (nearest first), moves them
+    up over the leader's entry and pads with zero slots (mask 0) to ``n_out``; entries 0-18 are unchanged. The
+    leader is already in entries 0-18 (its pose and velocities in Eq. 24's error geometry); for a learner, its
+    second appearance in the block, in other units and in any slot, is a confound (docs/results/ppo_recipe,
+    session 8). An env with K = ``n_out`` + 1 slots always leaves ``n_out`` followers here when that many are in
+    reach. Pure numpy, batched; the dtype is ``obs``'s.
+    """
+    obs = np.asarray(obs)
+    if obs.ndim != 2 or obs.shape[1] < NB0 or (obs.shape[1] - NB0) % NBW:
+        raise ValueError(f"followers_only takes layout-2 observations (M, 19 + 6 K), got shape {obs.shape}")
+    if isinstance(n_out, bool) or not isinstance(n_out, (int, np.integer)) or not 0 <= n_out <= MAX_NEIGHBOURS:
+        raise ValueError(f"n_out must be an int in [0, {MAX_NEIGHBOURS}], got {n_out!r}")
+    m, k = obs.shape[0], (obs.shape[1] - NB0) // NBW
+    block = obs[:, NB0:].reshape(m, k, NBW)
+    keep = (block[..., NBW - 1] != 0) & (block[..., 4] == 0)  # valid, and not the leader
+    order = np.argsort(~keep, axis=1, kind="stable")  # the kept entries first, in their order
+    kept = np.take_along_axis(keep, order, axis=1)[..., None]
+    block = np.where(kept, np.take_along_axis(block, order[..., None], axis=1), 0)
+    out = np.zeros((m, NB0 + NBW * n_out), dtype=obs.dtype)
+    out[:, :NB0] = obs[:, :NB0]
+    n = min(k, n_out)
+    out[:, NB0 : NB0 + NBW * n] = block[:, :n].reshape(m, NBW * n)
+    return out
+
+
 MODE_CODES = {"ideal": 0, "scanner": 1, "acoustic": 2, "scanner+acoustic": 3}
 
 
@@ -546,4 +574,4 @@ def sense_and_perceive(y, t, slots, a, seen, sensing, ps, perceive_on, reset, en
 
 
 __all__ = ["LAYOUTS", "MAX_NEIGHBOURS", "LEADER_FIELDS", "NEIGHBOUR_FIELDS", "ObsLayout", "Perception",
-           "perception_buffers", "sense_and_perceive", "MODE_CODES"]  # fmt: skip
+           "perception_buffers", "sense_and_perceive", "MODE_CODES", "followers_only"]  # fmt: skip

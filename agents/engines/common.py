@@ -59,8 +59,7 @@ def _score(brain, scenario, seed: int, cfg) -> dict:
     ec = cfg.env_config()
     lay = ec.layout
     traj, ep = run_episode(brain, scenario, seed, cfg.limits, cfg.action_mode, name="held-out",
-                           obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=ec.sensing,
-                           filter_neighbours=ec.n_neighbours or 3)  # fmt: skip
+                           obs_layout=lay.version, n_neighbours=lay.n_neighbours, sensing=ec.sensing)
     return score_trajectory(traj, ep)
 
 
@@ -179,7 +178,8 @@ def policy_meta(cfg, num_timesteps: int, wall_s: float) -> dict:
             "action_mode": cfg.action_mode, "control_dt": ec.control_dt, "env_substeps": ec.substeps,
             "residual": cfg.residual, "residual_scale": cfg.residual_scale if cfg.residual else 0.0,
             "residual_gate_m": cfg.residual_gate_m if cfg.residual else 0.0,
-            "policy_input": getattr(cfg, "policy_input", "observed")}  # fmt: skip
+            "policy_input": getattr(cfg, "policy_input", "observed"),
+            "neighbours": getattr(cfg, "neighbours", "all")}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- interruption

@@ -3,11 +3,12 @@
 Every follower of every scenario is one SB3 environment (:class:`agents.sb3_vec.FormationVecEnv`, parameter
 sharing). The environment stack (:func:`build_env`)::
 
-    FormationVecEnv -> [AbsErrorReward] -> [LawVecEnv] -> [RepeatVecEnv] -> [the algorithm's wrapper]
-        -> VecMonitor -> TrainingReward -> VecNormalize
+    FormationVecEnv -> [AbsErrorReward] -> [LawVecEnv] -> [FollowersOnly] -> [RepeatVecEnv]
+        -> [the algorithm's wrapper] -> VecMonitor -> TrainingReward -> VecNormalize
 
 (:class:`LawVecEnv` for a residual, or with ``policy_input="estimated"``: the network then reads the law's
-leader estimate, and a residual is composed from the same estimate.)
+leader estimate, and a residual is composed from the same estimate. :class:`FollowersOnly` with
+``neighbours="followers"``: the network's neighbour block without the leader.)
 
 Residual mode: the policy's action is a bounded correction of the three-input Lyapunov law,
 ``action = clip(lyapunov_3in(obs) + residual_scale * policy_action, -1, 1)``, the baseline computed from the raw
@@ -53,7 +54,7 @@ from agents.engines.common import (
 from agents.policy import NumpyPolicy, estimated_input, export_policy, residual_action
 from agents.progress import StatusLine, shows_bar
 from agents.sb3_vec import FormationVecEnv
-from auvform_env.perceive import NB0
+from auvform_env.perceive import NB0, followers_only
 
 CHECKPOINT_DIR = "checkpoint"
 CHECKPOINT_FILES = ("state.json", "model.zip", "vecnormalize.pkl")
@@ -110,6 +111,26 @@ class LawVecEnv(VecEnvWrapper):
             for i in ended:
                 infos[i]["terminal_observation"] = x[i]
         return self._read(raw), rew, done, infos
+
+
+class FollowersOnly(VecEnvWrapper):
+    """The network's neighbour block without the leader (:attr:`TrainConfig.neighbours` "followers"): every
+    observation, terminal ones included, through :func:`auvform_env.perceive.followers_only` to the network's
+    ``layout`` (the env below perceives one slot more), exactly as :class:`~agents.policy.NumpyPolicy` reads it."""
+
+    def __init__(self, venv, layout):
+        super().__init__(venv, observation_space=layout.space())
+        self.k = layout.n_neighbours
+
+    def reset(self):
+        return followers_only(self.venv.reset(), self.k)
+
+    def step_wait(self):
+        obs, rew, done, infos = self.venv.step_wait()
+        for info in infos:
+            if "terminal_observation" in info:
+                info["terminal_observation"] = followers_only(info["terminal_observation"][None], self.k)[0]
+        return followers_only(obs, self.k), rew, done, infos
 
 
 class AbsErrorReward(VecEnvWrapper):
@@ -266,6 +287,8 @@ def build_env(cfg, monitor_path: str | None = None, append_monitor: bool = False
     estimated = getattr(cfg, "policy_input", "observed") == "estimated"
     if cfg.residual or estimated:
         venv = LawVecEnv(venv, ec, (cfg.residual_scale, cfg.residual_gate_m) if cfg.residual else None, estimated)
+    if getattr(cfg, "neighbours", "all") == "followers":
+        venv = FollowersOnly(venv, cfg.network_config().layout)
     if cfg.action_repeat > 1:
         venv = RepeatVecEnv(venv, cfg.action_repeat)
     venv = VecMonitor(algorithms.get(cfg.algorithm).wrap(venv, ec))
@@ -300,11 +323,16 @@ def learning_rate(cfg):
     return cfg.learning_rate if final is None else LinearLR(cfg.learning_rate, final)
 
 
+def _network_config(cfg):
+    """The env config of the network's input (an old run's config, before ``neighbours``: the env's)."""
+    return cfg.network_config() if hasattr(cfg, "network_config") else cfg.env_config()
+
+
 def _new_model(cfg, vecnorm):
     """A fresh model of ``cfg``'s algorithm: its policy from the algorithm entry, the shared hyper-parameters."""
     shared = dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)), activation_fn=torch.nn.Tanh,
                   log_std_init=cfg.log_std_init)  # fmt: skip
-    policy, policy_kwargs = algorithms.get(cfg.algorithm).policy(cfg.env_config().layout.dim, shared)
+    policy, policy_kwargs = algorithms.get(cfg.algorithm).policy(_network_config(cfg).layout.dim, shared)
     return _sb3_class(cfg)(
         policy, vecnorm, tensorboard_log=cfg.out_dir, policy_kwargs=policy_kwargs, learning_rate=learning_rate(cfg),
         n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
@@ -418,11 +446,10 @@ class _Trainer:
 
     def brain(self, n):
         """The deterministic policy exactly as it would be exported now: a round trip through a policy file."""
-        ec = self.cfg.env_config()
         with tempfile.TemporaryDirectory() as d:
             path = export_policy(self.model, self.vecnorm, policy_meta(self.cfg, n, self.wall()),
-                                 os.path.join(d, "policy.npz"), config=ec)  # fmt: skip
-            return NumpyPolicy.load(path, config=ec)
+                                 os.path.join(d, "policy.npz"), config=_network_config(self.cfg))  # fmt: skip
+            return NumpyPolicy.load(path, config=self.cfg.env_config())
 
     def evaluate(self, n):
         self.last_eval = n
@@ -514,5 +541,5 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
         json.dump({"num_timesteps": int(n), "wall_s": trainer.wall()}, fh, indent=2)
     if export:
         export_policy(model, vecnorm, policy_meta(cfg, n, trainer.wall()), os.path.join(out, "policy.npz"),
-                      config=cfg.env_config())  # fmt: skip
+                      config=_network_config(cfg))  # fmt: skip
     return out
