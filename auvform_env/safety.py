@@ -153,9 +153,16 @@ class CBFParams:
         docs/results/safety.md). The slots of the random family keep margin_m, so its draws do not depend on
         the sensing.
     alpha1, alpha2 (1/s): the class-K rates. alpha1 = 1 lets a neighbour at distance d close in at most
-        alpha1 (d^2 - D^2) / (2 d) (0.9 m/s at 2 m, 0.3 m/s at 1 m); alpha2 = 2 is the rate at which that
-        velocity-level condition is restored, well below the velocity loop's K = 10 1/s so that the second
-        derivative model (nu' = K (V_c - nu)) is the one that matters.
+        alpha1 (d^2 - D^2) / (2 d) (0.9 m/s at 2 m, 0.3 m/s at 1 m); alpha2 = 4 is the rate at which that
+        velocity-level condition is restored, below the velocity loop's K = 10 1/s so that the second
+        derivative model (nu' = K (V_c - nu)) is the one that matters. Chosen by measurement (session 9, ideal
+        sensing, the safety table: every Section 6 scenario x {none, realistic} x seeds 0-9, random-3, random-6;
+        docs/results/safety.md): at 2 (the earlier default) six followers on a ring 1.5 m apart (random-6 seed 5)
+        cycle metres from their slots under the filter; 3 and 4 hold them (ppo-f1+cbf on random-6, seeds 0-29:
+        0.19 m at 2, 0.12 m at 3 and 4), 4 also lowers F2-3 and random-6 for the law and moves no other cell by
+        more than 3 % (F2-five@none 0.654 -> 0.636 m); at 5, 6 and 10 uncertainty@realistic loses the formation
+        in 10 of 10 seeds (the 16x-mass followers are let close, then cannot brake) and F2-3@realistic grows 3x.
+        Under the scanner modes alpha2_scanner applies instead.
     neighbour_accel (m/s^2): the bound a_nb on a perceived vehicle's acceleration (its controller is not
         known): 0.3 m/s^2, the order of the leader's turning accelerations on the paper's paths (u_d r_d).
     alpha2_scanner (1/s): alpha2 under the scanner (module docstring): 10 1/s, the velocity loop's K, so that
@@ -171,7 +178,7 @@ class CBFParams:
 
     margin_m: float = 0.3
     alpha1: float = 1.0
-    alpha2: float = 2.0
+    alpha2: float = 4.0
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 10.0
     alpha2_recover: float = 10.0

@@ -218,7 +218,28 @@ def test_bad_filter_options_name_the_field(opts, match):
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
     assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha2_recover,
-            p.backup_horizon_s) == (0.3, 1.0, 2.0, 0.3, 10.0, 10.0, 0.6)
+            p.backup_horizon_s) == (0.3, 1.0, 4.0, 0.3, 10.0, 10.0, 0.6)
+
+
+@pytest.mark.parametrize("alpha2, holds", [(2.0, False), (4.0, True)])
+def test_six_followers_on_a_tight_ring_are_held_at_the_default_rate(alpha2, holds, monkeypatch):
+    """random-6 seed 5 under the realistic limits: six slots on one ring 2 m around the leader on the sine path,
+    1.53 m apart. The three-input law with the filter at alpha2 = 2 keeps the rear followers cycling metres from
+    their slots (steady RMS 1.9 m); at the default 4 it holds the formation (0.063 m), scored from the true state
+    as auvform evaluate scores it (CBFParams docstring)."""
+    import importlib
+
+    from agents.evaluate import episode_scenario, make_controller, resolve_spec, run_episode, score_trajectory
+
+    scen = episode_scenario(resolve_spec("random-6"), 5, "realistic", 0.5)
+    ctrl = make_controller("lyapunov-3in+cbf", EnvConfig(limits="realistic"))
+    pe = importlib.import_module("auvform_env.parallel_env")  # the module (the package exports the function)
+    orig = pe.parallel_env
+    monkeypatch.setattr(pe, "parallel_env", lambda scenario, **kw: orig(scenario, **kw, cbf={"alpha2": alpha2}))
+    traj, ep = run_episode(ctrl, scen, 5, "realistic")
+    m = score_trajectory(traj, ep)
+    assert not ep["collision"]
+    assert (m["steady_rms_m"] < 0.2) == holds
 
 
 def test_filter_parallel_batch_equals_serial():
