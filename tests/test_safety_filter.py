@@ -201,7 +201,7 @@ def test_barrier_derivatives_against_finite_differences():
 @pytest.mark.parametrize("opts,match", [
     ({"safety_filter": "qp"}, "safety_filter"),
     ({"safety_filter": "cbf", "action_mode": "force"}, "action_mode"),
-    ({"safety_filter": "cbf", "n_neighbours": 0}, "n_neighbours"),
+    ({"safety_filter": "cbf", "n_neighbours": -1}, "n_neighbours"),  # 0 is fine: the filter perceives every vehicle
     ({"cbf": {"alpha1": 0.0}}, "alpha1"),
     ({"cbf": {"margin_m": -1.0}}, "margin_m"),
     ({"cbf": {"alpha2_recover": 0.0}}, "alpha2_recover"),
