@@ -336,23 +336,12 @@ def true_errors(batch, b: int = 0) -> np.ndarray:
     return np.array(batch.errors[b], dtype=float)
 
 
-def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
-                duration: float | None = None, name: str | None = None, obs_layout: int | None = None,
-                n_neighbours: int | None = None, sensing="ideal"):  # fmt: skip
-    """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
-
-    The env: ``limits``, ``action_mode``, ``sensing`` and the observation layout ``obs_layout`` /
-    ``n_neighbours`` (None: the controller's own, :func:`controller_layout`); a controller that declares
-    another layout than the env's is refused (ValueError), rather than fed the wrong floats.
-    The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
-    forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
-    controller and are never read back. A controller with ``safety_filter = "cbf"`` (:class:`Filtered`) runs in
-    an env with the CBF filter on, which perceives every other vehicle whatever the controller's layout holds.
-    """
-    from auvform_env.formation import formation_lyapunov
+def _episode_env(controller, scenario, limits, action_mode, duration, name, obs_layout, n_neighbours, sensing):
+    """(ParallelEnv, safety filter name) of :func:`run_episode`: the controller's layout unless one is given (a
+    controller that declares another is refused), its safety filter, the evaluation's limits, action mode and
+    sensing."""
     from auvform_env.parallel_env import parallel_env
     from auvform_env.perceive import ObsLayout
-    from auvform_env.trajectory import Trajectory
 
     own = controller_layout(controller)
     layout = ObsLayout(own.version if obs_layout is None else obs_layout,
@@ -369,7 +358,27 @@ def run_episode(controller, scenario, seed: int, limits: str = "realistic", acti
         opts["safety_filter"] = filt
     if duration is not None and scenario == "random":
         opts["duration"] = float(duration)
-    env = parallel_env(scenario, **opts)
+    return parallel_env(scenario, **opts), filt
+
+
+def run_episode(controller, scenario, seed: int, limits: str = "realistic", action_mode: str = "velocity",
+                duration: float | None = None, name: str | None = None, obs_layout: int | None = None,
+                n_neighbours: int | None = None, sensing="ideal"):  # fmt: skip
+    """Run one episode through the ParallelEnv; returns (Trajectory, episode info dict).
+
+    The env: ``limits``, ``action_mode``, ``sensing`` and the observation layout ``obs_layout`` /
+    ``n_neighbours`` (None: the controller's own, :func:`controller_layout`); a controller that declares
+    another layout than the env's is refused (ValueError), rather than fed the wrong floats.
+    The Trajectory holds the true state only: poses and velocities from ``batch.y``, commands and
+    forces from ``batch.aux``, follower errors from :func:`true_errors`; the observations go to the
+    controller and are never read back. A controller with ``safety_filter = "cbf"`` (:class:`Filtered`) runs in
+    an env with the CBF filter on, which perceives every other vehicle whatever the controller's layout holds.
+    """
+    from auvform_env.formation import formation_lyapunov
+    from auvform_env.trajectory import Trajectory
+
+    env, filt = _episode_env(controller, scenario, limits, action_mode, duration, name, obs_layout, n_neighbours,
+                             sensing)  # fmt: skip
     obs, _ = env.reset(seed=int(seed))
     controller.reset(seed)
     batch = env.batch

@@ -358,8 +358,7 @@ class TrainConfig:
             duration=self.duration,
             single=self.single,
             obs_layout=self.obs_layout,
-            n_neighbours=(self.n_neighbours + extra_slots if self.obs_layout == 2 or self.safety_filter == "none"
-                          else 3),
+            n_neighbours=self.n_neighbours + extra_slots,
             sensing=self.sensing,
             safety_filter=self.safety_filter,
             **kw,

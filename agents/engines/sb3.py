@@ -127,9 +127,11 @@ class FollowersOnly(VecEnvWrapper):
 
     def step_wait(self):
         obs, rew, done, infos = self.venv.step_wait()
-        for info in infos:
-            if "terminal_observation" in info:
-                info["terminal_observation"] = followers_only(info["terminal_observation"][None], self.k)[0]
+        ended = [i for i, info in enumerate(infos) if "terminal_observation" in info]
+        if ended:  # one batched call for every env that ended this step
+            final = followers_only(np.stack([infos[i]["terminal_observation"] for i in ended]), self.k)
+            for i, x in zip(ended, final):
+                infos[i]["terminal_observation"] = x
         return followers_only(obs, self.k), rew, done, infos
 
 
@@ -323,16 +325,11 @@ def learning_rate(cfg):
     return cfg.learning_rate if final is None else LinearLR(cfg.learning_rate, final)
 
 
-def _network_config(cfg):
-    """The env config of the network's input (an old run's config, before ``neighbours``: the env's)."""
-    return cfg.network_config() if hasattr(cfg, "network_config") else cfg.env_config()
-
-
 def _new_model(cfg, vecnorm):
     """A fresh model of ``cfg``'s algorithm: its policy from the algorithm entry, the shared hyper-parameters."""
     shared = dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)), activation_fn=torch.nn.Tanh,
                   log_std_init=cfg.log_std_init)  # fmt: skip
-    policy, policy_kwargs = algorithms.get(cfg.algorithm).policy(_network_config(cfg).layout.dim, shared)
+    policy, policy_kwargs = algorithms.get(cfg.algorithm).policy(cfg.network_config().layout.dim, shared)
     return _sb3_class(cfg)(
         policy, vecnorm, tensorboard_log=cfg.out_dir, policy_kwargs=policy_kwargs, learning_rate=learning_rate(cfg),
         n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
@@ -448,7 +445,7 @@ class _Trainer:
         """The deterministic policy exactly as it would be exported now: a round trip through a policy file."""
         with tempfile.TemporaryDirectory() as d:
             path = export_policy(self.model, self.vecnorm, policy_meta(self.cfg, n, self.wall()),
-                                 os.path.join(d, "policy.npz"), config=_network_config(self.cfg))  # fmt: skip
+                                 os.path.join(d, "policy.npz"), config=self.cfg.network_config())  # fmt: skip
             return NumpyPolicy.load(path, config=self.cfg.env_config())
 
     def evaluate(self, n):
@@ -541,5 +538,5 @@ def train(cfg, resume: bool = False, step_hook=None, export: bool = True) -> str
         json.dump({"num_timesteps": int(n), "wall_s": trainer.wall()}, fh, indent=2)
     if export:
         export_policy(model, vecnorm, policy_meta(cfg, n, trainer.wall()), os.path.join(out, "policy.npz"),
-                      config=_network_config(cfg))  # fmt: skip
+                      config=cfg.network_config())  # fmt: skip
     return out
