@@ -127,6 +127,13 @@ class FormationBatch:
         # neighbour accelerations are estimated from consecutive perceived velocities when those are current
         # (exact neighbours: ideal and acoustic modes); the scanner's held, differenced ones are too coarse
         self._estimate_acc = not config.sensing.scanner_on
+        # under "acoustic" alone the leader is known only by its messages: the filter adds it, dead-reckoned
+        # (safety.py, "Leader by message"); under the scanner modes it is perceived like any other vehicle
+        sn = config.sensing
+        msg_row = sn.acoustic_on and not sn.scanner_on and config.cbf.leader_messages != "never"
+        out = self.sensing.out
+        use = self._filter_on and msg_row
+        self._leader_messages = (out.msg, out.msg_sent_t, out.msg_age, out.have_msg) if use else None
         mode = config.cbf.adapt_authority
         self._adapt = mode == "always" or (mode == "scanner" and config.sensing.scanner_on)
         # the random family keeps its slots this far apart at least (random_family.random_scenario)
@@ -270,7 +277,8 @@ class FormationBatch:
         if self._filter_on:
             filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
                             self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
-                            self.filter_correction, self.filter_infeasible, self._adapt, self.aux)  # fmt: skip
+                            self.filter_correction, self.filter_infeasible, self._adapt, self.aux,
+                            self._leader_messages)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         # a new aux every period: info hands out views of it (forces, U1), which a strided copy took 3 % of a step

@@ -40,6 +40,22 @@ def body_accel(u, v, r, fu, fv, tr, m11, m22, m33, xu, yv, nr, xuu, yvv, nrr):
     return du, dv, dr
 
 
+@jitable
+def twist_arc(u, v, r, tau):
+    """Displacement (dx, dy) and rotation dth of a body moving with the constant body twist (u, v, r) for tau.
+
+    (dx, dy) is in the body frame at the start: the integral of R(r s) (u, v) over s in [0, tau],
+    dx = u A - v B, dy = u B + v A, A = tau sinc(r tau), B = tau sin(r tau / 2) sinc(r tau / 2) (sinc x =
+    sin x / x: exact, with no branch at r = 0). dth = r tau.
+    Used by the leader estimator (:mod:`baselines.estimators`) and by the CBF filter's dead-reckoned leader
+    (:mod:`auvform_env.safety`); element-wise on arrays from Python, scalar in compiled kernels.
+    """
+    th = r * tau
+    A = tau * np.sinc(th / np.pi)  # numpy's sinc is sin(pi x) / (pi x)
+    B = tau * np.sin(0.5 * th) * np.sinc(th / (2.0 * np.pi))
+    return u * A - v * B, u * B + v * A, th
+
+
 def wrap_angle(a):
     """Wrap to (-pi, pi]: a + 2 pi floor((pi - a) / (2 pi)) = pi - mod(pi - a, 2 pi) (floor is cheaper)."""
     return a + 2.0 * np.pi * np.floor((np.pi - a) / (2.0 * np.pi))

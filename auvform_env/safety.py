@@ -104,6 +104,22 @@ stops acting; after ``detour_max_s`` (10 s) it ends too and the next one goes ro
 only on a stalled follower: a run in which no follower stays stalled for detour_after_s is the same as without
 it, bit for bit.
 
+**Leader by message** (``leader_messages``: "acoustic", the default, or "never"). Under ``sensing="acoustic"``
+alone the leader is not perceived: it is known only by its last modem message (pose and body twist at the send
+time, aged tau = msg_age, 1-3 s and more after a loss; :mod:`auvform_env.sensing`). The filter then adds it as
+one more row, dead-reckoned under its message's constant twist (the arc of :func:`~auvform_env.dynamics.
+twist_arc`, as the law's estimator does; acceleration the twist's centripetal one), with a distance that grows
+with the age, since the leader may have turned since: D_L = D + min(0.5 a tau^2, msg_margin_max_m), the
+distance by which a vehicle accelerating at a leaves its dead-reckoned arc in tau. The acceleration a is what
+the messages themselves reveal: at each new message, the previous one's reckoning to the new send time misses
+the new position by e over the T between them, i.e. an unmodelled 2 e / T^2; a = max(msg_accel, msg_accel_gain
+x that). On a path of constant twist (the circle) the reckoning is exact and the row keeps D; where the leader
+turns (the sine path: e ~ 2 m at tau = 2.8 s) the follower keeps away as far as the information demands. The
+row's h = |d|^2 - D_L^2 has h' = 2 d.w - 2 D_L D_L' and h'' = 2 |w|^2 + 2 d.(a_j - a_i) - 2 (D_L'^2 + D_L D_L'')
+(D_L' = a tau, D_L'' = a below the cap, 0 at it): the follower moves off before the growing distance reaches
+it. A new message resets tau, and D_L falls. Under the scanner modes the leader is perceived like any other
+vehicle and the row is not added.
+
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The QP leaves the yaw-rate command alone (it does not appear at this
 order); only a backup sets it.
@@ -143,11 +159,12 @@ import numpy as np
 
 from . import validate as V
 from ._jit import get_num_threads, inlined, jitable, kernel, parallel_kernel, prange, renamed
-from .dynamics import body_accel
+from .dynamics import body_accel, twist_arc
 from .perceive import NB0, NBW
 
 SAFETY_FILTERS = ("none", "cbf")
 ADAPT_AUTHORITY = ("never", "scanner", "always")
+LEADER_MESSAGES = ("never", "acoustic")
 AUTH_EXCITE = 0.5  # m/s^2: the least predicted acceleration that updates the authority estimate
 AUTH_GAIN = 0.2  # the estimate's update per period (time constant ~0.1 s at 50 Hz)
 AUTH_MIN = 0.02
@@ -200,6 +217,10 @@ class CBFParams:
         approach seen (the leader's start transient) closes its distance; 0 turns the backup off.
     adapt_authority: where the backup's prediction uses the estimated acceleration authority of the follower
         (module docstring, "Backup"): "scanner" (default: the scanner modes), "always" or "never".
+    leader_messages, msg_accel (m/s^2), msg_accel_gain, msg_margin_max_m (m): the leader dead-reckoned from its
+        last message under ``sensing="acoustic"`` (module docstring, "Leader by message"): "acoustic" (default)
+        adds it, "never" leaves the leader out as before; its margin 0.5 a tau^2 up to msg_margin_max_m, a the
+        larger of msg_accel and msg_accel_gain times the acceleration the last message revealed.
     """
 
     margin_m: float = 0.3
@@ -214,6 +235,10 @@ class CBFParams:
     detour_after_s: float = 1.0
     detour_speed: float = 0.2
     detour_max_s: float = 10.0
+    leader_messages: str = "acoustic"
+    msg_accel: float = 0.0
+    msg_accel_gain: float = 1.5
+    msg_margin_max_m: float = 2.5
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
@@ -227,6 +252,12 @@ class CBFParams:
         V.number(self, "detour_after_s", lo=0.0, hi=1e3, unit="s")
         V.number(self, "detour_speed", lo=0.0, lo_open=True, hi=1e3, unit="m/s")
         V.number(self, "detour_max_s", lo=0.0, lo_open=True, hi=1e4, unit="s")
+        V.number(self, "msg_accel", lo=0.0, hi=1e3, unit="m/s^2")
+        V.number(self, "msg_accel_gain", lo=0.0, hi=1e3, unit="")
+        V.number(self, "msg_margin_max_m", lo=0.0, hi=100.0, unit="m")
+        if self.leader_messages not in LEADER_MESSAGES:
+            raise ValueError(f"cbf leader_messages must be one of {list(LEADER_MESSAGES)}, "
+                             f"got {self.leader_messages!r}")
         if self.adapt_authority not in ADAPT_AUTHORITY:
             raise ValueError(f"cbf adapt_authority must be one of {list(ADAPT_AUTHORITY)}, "
                              f"got {self.adapt_authority!r}")
@@ -241,7 +272,8 @@ class CBFParams:
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
         allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
                    "backup_horizon_s", "adapt_authority", "margin_scanner_m", "detour_after_s",
-                   "detour_speed", "detour_max_s"]
+                   "detour_speed", "detour_max_s", "leader_messages", "msg_accel", "msg_accel_gain",
+                   "msg_margin_max_m"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -277,6 +309,9 @@ class SafetyRec(NamedTuple):
     dt_after: float  # detour_after_s (s); 0: no detours
     dt_speed: float  # detour_speed (m/s)
     dt_max: float  # detour_max_s (s)
+    msg_acc: float  # msg_accel (m/s^2): the dead-reckoned leader's margin 0.5 a tau^2, a at least this ...
+    msg_gain: float  # ... and at least msg_accel_gain times the acceleration the last message revealed ...
+    msg_dmax: float  # ... up to msg_margin_max_m (m)
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
@@ -289,7 +324,8 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
                      params.alpha1 * params.alpha2_recover, gains.K3, float(scale[2]), float(sp[2]),
                      params.backup_horizon_s, float(safety_radius),
                      float(safety_radius) + params.margin_scanner_m, params.detour_after_s,
-                     params.detour_speed, params.detour_max_s)  # fmt: skip
+                     params.detour_speed, params.detour_max_s, params.msg_accel,
+                     params.msg_accel_gain, params.msg_margin_max_m)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -555,17 +591,20 @@ def _leader_accel(s_vel, s_t, b, j, vid, vx, vy, cr, sr, tb, dt):
 
 
 @inlined
-def _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r):
+def _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r, dist_d=0.0, dist_dd=0.0):
     """One row a . (u_c, v_c) <= rhs of the relative-degree-2 condition (module docstring) for a vehicle at d =
     (dx, dy) with relative velocity w = (wu, wv) and acceleration (ax, ay), all in the follower's frame; returns
     (a_0, a_1, rhs, psi_1). The class-K rate of psi_1 = h' + alpha1 h is alpha2 (k1, k0) while psi_1 >= 0 and
-    alpha2_recover (k1r, k0r) once it is violated (an extended class-K function need not be odd)."""
+    alpha2_recover (k1r, k0r) once it is violated (an extended class-K function need not be odd). A distance D
+    that grows at dist_d = D' (m/s), dist_dd = D'' (the dead-reckoned leader's, module docstring "Leader by
+    message") adds -2 D D' to h' and -2 (D'^2 + D D'') to h''; with both 0 the row is the constant-D one, bit
+    for bit."""
     dn = math.sqrt(dx * dx + dy * dy)
     h = dx * dx + dy * dy - dist * dist
-    hd = 2.0 * (dx * wu + dy * wv)
+    hd = 2.0 * (dx * wu + dy * wv) - 2.0 * dist * dist_d
     rhs = (2.0 * (wu * wu + wv * wv) + 2.0 * (dx * ax + dy * ay)
            + 2.0 * (rec.K1 * dx * u + rec.K2 * dy * v) + 2.0 * r * (dx * v - dy * u)
-           - 2.0 * dn * rec.a_nb)  # fmt: skip
+           - 2.0 * dn * rec.a_nb) - 2.0 * (dist_d * dist_d + dist * dist_dd)  # fmt: skip
     psi1 = hd + rec.a1 * h
     if psi1 >= 0.0:
         rhs = rhs + k1 * hd + k0 * h  # the sum in the order of the one-rate build
@@ -609,18 +648,55 @@ def _detour(n0, n1, A, b, m, nbr, rid, u, v, b_, j, tb, dt, rec, s_det, s_det_t,
     return c0 + mag * sd * A[q, 1], c1 - mag * sd * A[q, 0]
 
 
-def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible,
-            n_chunks):  # fmt: skip
+@inlined
+def _message_leader(msg, tau, x, y_, phi, u, v):
+    """The leader dead-reckoned from the last message (module docstring, "Leader by message"): its position,
+    velocity and acceleration relative to the follower at (x, y_, phi) moving at (u, v), in the follower's frame.
+    msg = (x, y, phi, u, v, r) of the leader when sent (earth frame), tau its age (s)."""
+    ddx, ddy, dth = twist_arc(msg[3], msg[4], msg[5], tau)
+    c, s = math.cos(msg[2]), math.sin(msg[2])
+    ex, ey = msg[0] + c * ddx - s * ddy - x, msg[1] + s * ddx + c * ddy - y_
+    c, s = math.cos(msg[2] + dth), math.sin(msg[2] + dth)
+    vx, vy = c * msg[3] - s * msg[4], s * msg[3] + c * msg[4]  # the leader's earth velocity now
+    c, s = math.cos(phi), math.sin(phi)
+    wx, wy = vx - (c * u - s * v), vy - (s * u + c * v)
+    ax, ay = -msg[5] * vy, msg[5] * vx  # its constant twist's (centripetal) acceleration
+    return (c * ex + s * ey, -s * ex + c * ey, c * wx + s * wy, -s * wx + c * wy, c * ax + s * ay,
+            -s * ax + c * ay)  # fmt: skip
+
+
+@inlined
+def _reveal(m, ts, s_msg, s_msg_t, s_msg_a, b, j):
+    """A new message m sent at ts (module docstring, "Leader by message"): the acceleration a = 2 e / T^2 that
+    explains the miss e of the previous message's dead reckoning over the T between their send times; remember
+    m."""
+    T = ts - s_msg_t[b, j]
+    if math.isfinite(T) and T > 0.0:
+        p = s_msg[b, j]
+        ddx, ddy, _ = twist_arc(p[3], p[4], p[5], T)
+        c, s = math.cos(p[2]), math.sin(p[2])
+        ex, ey = m[0] - (p[0] + c * ddx - s * ddy), m[1] - (p[1] + s * ddx + c * ddy)
+        s_msg_a[b, j] = 2.0 * math.sqrt(ex * ex + ey * ey) / (T * T)
+    for i in range(6):
+        s_msg[b, j, i] = m[i]
+    s_msg_t[b, j] = ts
+
+
+def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
+            msg_sent, msg_age, have_msg, use_msg, n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
     :class:`FilterState` of the neighbour-acceleration estimates (used when ``estimate``); active/corr/
-    infeasible: (B, N) outputs."""
+    infeasible: (B, N) outputs. ``use_msg``: add the leader dead-reckoned from the last message msg (B, N, 6),
+    sent at msg_sent (B, N), of age msg_age (B, N), where have_msg (B, N) (module docstring, "Leader by
+    message")."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
     # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
     # inside a prange body (numba #5872, #7135, #10338; found in perceive.py)
     s_vel, s_t, s_phi, s_own, s_own_t, s_theta = st.vel, st.t, st.phi, st.own, st.own_t, st.theta
     s_det, s_det_t, s_stall, s_side = st.det, st.det_t, st.stall, st.side
+    s_msg, s_msg_t, s_msg_a = st.msg, st.msg_t, st.msg_a
     k1, k0 = (rec.k1, rec.k0) if estimate else (rec.k1_scan, rec.k0_scan)  # the scanner's rates (docstring)
     k1r, k0r = (rec.k1_rec, rec.k0_rec) if estimate else (rec.k1_scan, rec.k0_scan)
     dist = rec.dist if estimate else rec.dist_scan  # the scanner's margin (docstring)
@@ -628,8 +704,8 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
         A = np.empty((K + 4, 2))
         bb = np.empty(K + 4)
         best = np.empty(5)
-        nbr = np.empty((K, 6))  # the rows' vehicles, for the backup
-        rid = np.empty(K, np.int64)  # and their ids, for a detour
+        nbr = np.empty((K + 1, 6))  # the rows' vehicles, for the backup
+        rid = np.empty(K + 1, np.int64)  # and their ids, for a detour
         for b in range(c * B // n_chunks, (c + 1) * B // n_chunks):
             tb = t[b]
             for j in range(n):
@@ -666,6 +742,25 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     rid[m] = vid
                     violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
                     m += 1
+                if use_msg and have_msg[b, j]:
+                    if msg_sent[b, j] != s_msg_t[b, j]:  # a new message: how far the last one's reckoning missed
+                        _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+                    tau = msg_age[b, j]
+                    dx, dy, wu, wv, ax, ay = _message_leader(msg[b, j], tau, y[b, o], y[b, o + 1], phi, u, v)
+                    acc = max(rec.msg_acc, rec.msg_gain * s_msg_a[b, j])
+                    dm, dmd, dmdd = 0.5 * acc * tau * tau, acc * tau, acc
+                    if dm >= rec.msg_dmax:
+                        dm, dmd, dmdd = rec.msg_dmax, 0.0, 0.0
+                    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist + dm, rec, k1, k0, k1r,
+                                                     k0r, dmd, dmdd)  # fmt: skip
+                    na = math.sqrt(a0 * a0 + a1 * a1)
+                    if na > 0.0:
+                        A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na
+                        closing = closing or psi1 < 0.0
+                        nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
+                        rid[m] = 0
+                        violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
+                        m += 1
                 s_phi[b, j] = phi
                 active[b, j] = violated
                 infeasible[b, j] = False
@@ -708,12 +803,16 @@ class FilterState(NamedTuple):
     det_t: np.ndarray  # (B, N) when that detour began (s)
     stall: np.ndarray  # (B, N) how long the follower has been stalled against a vehicle (s)
     side: np.ndarray  # (B, N) the side of the next detour: +1 right-hand, -1 left
+    msg: np.ndarray  # (B, N, 6) the last message the follower has used (the leader by message)
+    msg_t: np.ndarray  # (B, N) its send time (s); -inf: none
+    msg_a: np.ndarray  # (B, N) the acceleration its dead reckoning missed by at the message after it (m/s^2)
 
 
 def filter_state(B: int, N: int) -> FilterState:
     return FilterState(np.zeros((B, N, N + 1, 2)), np.full((B, N, N + 1), -np.inf), np.zeros((B, N)),
                        np.zeros((B, N, 3)), np.full((B, N), -np.inf), np.ones((B, N)), np.full((B, N), -1, np.int64),
-                       np.zeros((B, N)), np.zeros((B, N)), np.ones((B, N)))  # fmt: skip
+                       np.zeros((B, N)), np.zeros((B, N)), np.ones((B, N)), np.zeros((B, N, 6)),
+                       np.full((B, N), -np.inf), np.zeros((B, N)))  # fmt: skip
 
 
 def reset_filter_state(st: FilterState, idx) -> None:
@@ -724,20 +823,27 @@ def reset_filter_state(st: FilterState, idx) -> None:
     st.det[idx] = -1
     st.stall[idx] = 0.0
     st.side[idx] = 1.0
+    st.msg_t[idx] = -np.inf
+    st.msg_a[idx] = 0.0
 
 
 def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
-                    infeasible, adapt=False, aux=None) -> None:  # fmt: skip
+                    infeasible, adapt=False, aux=None, messages=None) -> None:  # fmt: skip
     """:func:`_filter` on every env; large batches on every numba thread (same result). ``adapt``: estimate each
     follower's acceleration authority from its response to the last period's thrust, from ``aux`` (B, N + 1, >= 6),
-    the world's record of that period (forces in columns 3-5)."""
-    B = u_in.shape[0]
+    the world's record of that period (forces in columns 3-5). ``messages``: (msg, msg_sent_t, msg_age, have_msg) of
+    :class:`auvform_env.sensing.Sensed` to add the leader dead-reckoned from its last message (module
+    docstring, "Leader by message"); None: no such row."""
+    B, N = u_in.shape[0], u_in.shape[1]
     threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
     if aux is None:
-        aux, adapt = np.zeros((B, u_in.shape[1] + 1, 6)), False
+        aux, adapt = np.zeros((B, N + 1, 6)), False
+    use_msg = messages is not None
+    msg, msg_sent, msg_age, have_msg = messages if use_msg else (np.zeros((B, N, 6)), np.zeros((B, N)),
+                                                                 np.zeros((B, N)), np.zeros((B, N), bool))  # fmt: skip
     (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), bool(adapt),
-                                                          aux, float(dt), rec, plant, active, corr, infeasible,
-                                                          threads)  # fmt: skip
+                                                          aux, float(dt), rec, plant, active, corr, infeasible, msg,
+                                                          msg_sent, msg_age, have_msg, use_msg, threads)  # fmt: skip
 
 
 __all__ = ["SAFETY_FILTERS", "ADAPT_AUTHORITY", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2",

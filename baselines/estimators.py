@@ -87,26 +87,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from auvform_env.dynamics import wrap_angle
+from auvform_env.dynamics import twist_arc, wrap_angle  # twist_arc: the one copy (the CBF filter's too)
 from auvform_env.perceive import growing_gains  # noqa: F401 - the one copy; re-exported here
 
 KAPPA_MIN_JUMP = 0.02  # rad: smallest held-heading jump used to identify kappa (float32 rounding -> ~1e-5 error)
 
 
 # ---------------------------------------------------------------------------------------------- pure functions
-def twist_arc(u, v, r, tau):
-    """Displacement (dx, dy) and rotation dth of a body moving with the constant body twist (u, v, r) for tau.
-
-    (dx, dy) is in the body frame at the start: the integral of R(r s) (u, v) over s in [0, tau],
-    dx = u A - v B, dy = u B + v A, A = tau sinc(r tau), B = tau sin(r tau / 2) sinc(r tau / 2) (sinc x =
-    sin x / x: exact, with no branch at r = 0). dth = r tau.
-    """
-    th = r * tau
-    A = tau * np.sinc(th / np.pi)  # numpy's sinc is sin(pi x) / (pi x)
-    B = tau * np.sin(0.5 * th) * np.sinc(th / (2.0 * np.pi))
-    return u * A - v * B, u * B + v * A, th
-
-
 def dead_reckon(px, py, psi, u, v, r, tau):
     """The leader's pose (p_L, psi) in the follower's current frame, aged tau, advanced by its constant body
     twist (u, v, r) over tau: p_L + R(psi) twist_arc(u, v, r, tau), psi + r tau (psi not wrapped)."""
