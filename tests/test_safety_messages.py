@@ -153,3 +153,43 @@ def test_a_new_message_reveals_the_acceleration_its_predecessor_missed():
 def test_message_options_defaults_are_documented_values():
     p = CBFParams()
     assert (p.leader_messages, p.msg_accel, p.msg_accel_gain, p.msg_margin_max_m) == ("acoustic", 0.0, 1.5, 2.5)
+
+
+def test_under_acoustic_sensing_the_filter_is_deterministic_and_thread_independent():
+    """The message row's memory (the last message and the acceleration it revealed) is written inside the parallel
+    kernel: B = 64 envs on every numba thread equal the same envs on one, and a rerun with the seed is the same."""
+    import numba
+
+    from auvform_env.batch import FormationBatch
+
+    threads_list = (2, 1, 1) if numba.config.NUMBA_NUM_THREADS >= 2 else (1, 1)
+    out = []
+    for threads in threads_list:
+        numba.set_num_threads(threads)
+        try:
+            b = FormationBatch(EnvConfig(scenario="F1", limits="realistic", safety_filter="cbf", sensing="acoustic"),
+                               64)  # fmt: skip
+            b.reset(seed=3)
+            rng = np.random.default_rng(1)
+            n_active = 0
+            for _ in range(250):  # 5 s: past the first messages after the one at reset
+                b.step(rng.uniform(-1, 1, (64, 2, 3)))
+                n_active += int(b.filter_active.sum())
+            out.append((b.y.copy(), b.filter_memory.msg_a.copy(), n_active))
+        finally:
+            numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    for o in out[1:]:
+        assert np.array_equal(out[0][0], o[0]) and np.array_equal(out[0][1], o[1]) and out[0][2] == o[2]
+    assert out[0][2] > 0 and (out[0][1] > 0).any()  # the filter acted, and messages revealed accelerations
+
+
+@pytest.mark.parametrize("mode", ["acoustic", "scanner+acoustic"])
+def test_pettingzoo_and_gymnasium_api_with_the_filter_under_acoustic_sensing(mode):
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+    from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+    opts = {"sensing": mode, "safety_filter": "cbf"}
+    parallel_api_test(auvform_env.parallel_env("F2-five", **opts), num_cycles=50)
+    parallel_seed_test(lambda: auvform_env.parallel_env("random", random={"n_followers": 3}, **opts), num_cycles=50)
+    check_env(gym.make("AUVFormation-v0", scenario="F1", **opts).unwrapped, skip_render_check=True)
