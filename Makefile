@@ -56,20 +56,32 @@ lint: venv
 clean:
 	rm -rf $(VENV) $(RLVENV) demo runs .pytest_cache
 
-# Re-train the shipped policies (fixed seeds; about 10 minutes on 2 cores). See agents/policies/README.md.
+# Re-train the shipped policies (fixed seeds; about 50 minutes on 2 cores). See agents/policies/README.md.
+# ppo and residual: observation layout 2 with the one nearest other follower (session 11, as ppo-f1).
+NB1 := --obs-layout 2 --n-neighbours 1 --neighbours followers
+HARD := '{"disturbance_prob": 0.5, "disturbance_max": 2500.0, "mass_change_prob": 0.3, "mass_factor_range": [1.0, 16.0]}'
 policies: venv
-	$(BIN)/python -m agents.train --total-timesteps 2500000 --seed 0 --out runs/ppoR5 --n-epochs 10 \
+	$(BIN)/python -m agents.train $(NB1) --total-timesteps 2500000 --seed 0 --out runs/ppoR5 --n-epochs 10 \
 	    --reward-scale 0.01 --log-std-init -0.5 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 2048 \
 	    --eval-every 100000
-	$(BIN)/python -m agents.train --total-timesteps 1000000 --seed 0 --out runs/ppoFT1 --n-epochs 10 \
+	$(BIN)/python -m agents.train $(NB1) --total-timesteps 1000000 --seed 0 --out runs/ppoFT1 --n-epochs 10 \
 	    --reward-scale 0.01 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 4096 --eval-every 100000 \
 	    --init-from runs/ppoR5 --reset-log-std --learning-rate 1e-4 --log-std-init -1.6
-	$(BIN)/python -m agents.train --total-timesteps 1500000 --seed 1 --out runs/ppoFT3 --n-epochs 10 \
+	$(BIN)/python -m agents.train $(NB1) --total-timesteps 1500000 --seed 1 --out runs/ppoFT3 --n-epochs 10 \
 	    --reward-scale 0.01 --gamma 0.97 --action-repeat 5 --n-steps 256 --batch-size 8192 --eval-every 150000 \
 	    --init-from runs/ppoFT1 --reset-log-std --learning-rate 1e-4 --log-std-init -2.0
+	$(BIN)/python -m agents.train $(NB1) --residual --residual-scale 1.0 --residual-gate-m 0.3 \
+	    --total-timesteps 2000000 --seed 1 --out runs/residualG --n-epochs 10 --reward-scale 0.01 \
+	    --log-std-init -1.0 --gamma 0.97 --action-repeat 5 --n-steps 128 --batch-size 2048 --eval-every 200000 \
+	    --random-options $(HARD)
 	$(BIN)/python -m agents.train --residual --residual-scale 1.0 --residual-gate-m 0.3 --total-timesteps 2000000 \
-	    --seed 0 --out runs/residualG --n-epochs 10 --reward-scale 0.01 --log-std-init -1.0 --gamma 0.97 \
-	    --action-repeat 5 --n-steps 128 --batch-size 2048 --eval-every 200000 \
-	    --random-options '{"disturbance_prob": 0.5, "disturbance_max": 2500.0, "mass_change_prob": 0.3, "mass_factor_range": [1.0, 16.0]}'
+	    --seed 0 --out runs/residual_safe --n-epochs 10 --reward-scale 0.01 --log-std-init -1.0 --gamma 0.97 \
+	    --action-repeat 5 --n-steps 128 --batch-size 2048 --eval-every 200000 --safety-filter cbf \
+	    --random-options $(HARD)
+	PYTHON=$(BIN)/python agents/recipes/ppo_f1.sh 0 runs/ppo_f1_s0
+	PYTHON=$(BIN)/python agents/recipes/ppo_sensed.sh 0 runs/ppo_sensed_s0
 	cp runs/ppoFT3/policy.npz agents/policies/ppo_velocity.npz
 	cp runs/residualG/policy.npz agents/policies/residual_velocity.npz
+	cp runs/residual_safe/policy.npz agents/policies/residual_safe_velocity.npz
+	cp runs/ppo_f1_s0/policy.npz agents/policies/ppo_f1_velocity.npz
+	cp runs/ppo_sensed_s0/policy.npz agents/policies/ppo_sensed_velocity.npz

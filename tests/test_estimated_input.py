@@ -19,9 +19,10 @@ from auvform_env.perceive import ObsLayout
 from baselines.brains import LyapunovFollower
 from baselines.estimators import Estimate, estimated_observation
 
-POLICY_DIR = os.path.join(os.path.dirname(__file__), "..", "agents", "policies")
-RESIDUAL = os.path.join(POLICY_DIR, "residual_velocity.npz")
-PPO = os.path.join(POLICY_DIR, "ppo_velocity.npz")
+# layout-1 policies trained under ideal sensing (the ppo and residual shipped until session 10)
+DATA = os.path.join(os.path.dirname(__file__), "data")
+RESIDUAL = os.path.join(DATA, "layout1_residual_velocity.npz")
+PPO = os.path.join(DATA, "layout1_ppo_velocity.npz")
 
 
 def _rollout_obs(sensing, steps=60, seed=3):
@@ -120,11 +121,11 @@ def test_raw_input_keeps_the_file_layout():
 
 def test_the_estimate_gives_the_residual_the_law_precision_under_the_scanner():
     """F1@realistic under the scanner, 20 s, seeds 0-1: on the raw sensed values (zero leader velocities, held
-    poses) the shipped residual is far worse than the law (0.41 against 0.16 m on full episodes); on the estimate
+    poses) the layout-1 residual is far worse than the law (0.41 against 0.16 m on full episodes); on the estimate
     it is within 15 % of the law."""
     kw = dict(scenarios=["F1"], seeds=[0, 1], sensing="scanner", duration=20.0, init_noise=0.5)
-    rows = evaluate(["lyapunov-3in", "residual"], **kw)
-    raw = evaluate(["residual"], policy_input="raw", **kw)
+    rows = evaluate(["lyapunov-3in", "residual=" + RESIDUAL], **kw)
+    raw = evaluate(["residual=" + RESIDUAL], policy_input="raw", **kw)
 
     def mean(rs, c):
         return float(np.mean([r["steady_rms_m"] for r in rs if r["controller"] == c]))
@@ -139,7 +140,7 @@ def test_evaluation_cli_takes_policy_input(tmp_path, capsys):
     from agents.evaluate import main
 
     out = tmp_path / "ev"
-    assert main(["--controllers", "residual", "--scenarios", "F1", "--seeds", "0", "--duration", "1",
+    assert main(["--controllers", "residual=" + RESIDUAL, "--scenarios", "F1", "--seeds", "0", "--duration", "1",
                  "--sensing", "acoustic", "--policy-input", "raw", "--out", str(out)]) == 0  # fmt: skip
     import json
 

@@ -440,12 +440,18 @@ def test_overview_table_cells():
 
 # ----------------------------------------------------------------------------- sensing and observation layouts
 
+_DATA = os.path.join(os.path.dirname(__file__), "data")
+# layout-1 policies trained under ideal sensing (the ppo and residual shipped until session 10), under their names
+PPO1 = "ppo=" + os.path.join(_DATA, "layout1_ppo_velocity.npz")
+RES1 = "residual=" + os.path.join(_DATA, "layout1_residual_velocity.npz")
+
 
 def test_each_controller_runs_on_its_own_layout_under_the_evaluation_sensing():
-    """Lyapunov brains on layout 2 (K = n_neighbours), the shipped policies on their file's layout 1; under ideal
+    """Lyapunov brains on layout 2 (K = n_neighbours), layout-1 policies (the ppo and residual of sessions
+    1-10) on their file's layout 1; under ideal
     sensing layout 2's first 15 entries are layout 1's, so the Lyapunov rows equal a layout-1 evaluation's."""
     kw = dict(scenarios=["F1"], seeds=[0], duration=1.0, init_noise=0.3)
-    rows = ev.evaluate(["lyapunov-3in", "ppo", "residual"], n_neighbours=2, **kw)
+    rows = ev.evaluate(["lyapunov-3in", PPO1, RES1], n_neighbours=2, **kw)
     assert [(r["obs_layout"], r["n_neighbours"]) for r in rows] == [(2, 2), (1, 0), (1, 0)]
     assert [r["sensing"] for r in rows] == ["ideal"] * 3 and {r["sensing_options"] for r in rows} == {""}
     assert [r["trained_sensing"] for r in rows] == ["", "ideal", "ideal"]
@@ -457,7 +463,7 @@ def test_each_controller_runs_on_its_own_layout_under_the_evaluation_sensing():
 
 def test_sensing_reaches_every_controller_and_is_recorded(tmp_path):
     kw = dict(scenarios=["F1"], seeds=[0], duration=3.0, init_noise=0.3)
-    names = ["lyapunov-3in", "ppo", "residual"]
+    names = ["lyapunov-3in", PPO1, RES1]
     ideal = ev.evaluate(names, **kw)
     opts = {"mode": "scanner+acoustic", "acoustic": {"latency_s": 2.0, "loss": 0.2}}
     sensed = ev.evaluate(names, sensing=opts, out_dir=str(tmp_path / "run"), **kw)
@@ -513,8 +519,8 @@ def test_cli_evaluate_under_sensing_end_to_end(tmp_path, capsys):
 
     out = tmp_path / "ev"
     rc = main(["evaluate", "--sensing", "scanner+acoustic", "--n-neighbours", "3", "--controllers",
-               "lyapunov-3in,ppo,residual", "--scenarios", "F1", "--seeds", "0", "--duration", "10", "--out",
-               str(out)])  # fmt: skip
+               ",".join(["lyapunov-3in", PPO1, RES1]), "--scenarios", "F1", "--seeds", "0", "--duration", "10",
+               "--out", str(out)])  # fmt: skip
     printed = capsys.readouterr().out
     assert rc == 0
     rows = results.read_rows(str(out / "episodes.csv"))
@@ -539,8 +545,8 @@ def test_report_shows_the_sensing_when_rows_differ(tmp_path):
     from agents.report import write_report
 
     kw = dict(scenarios=["F1"], seeds=[0, 1], duration=0.6, init_noise=0.3)
-    ev.evaluate(["lyapunov-3in", "ppo"], out_dir=str(tmp_path / "a"), **kw)
-    ev.evaluate(["lyapunov-3in", "ppo"], sensing="scanner", out_dir=str(tmp_path / "b"), **kw)
+    ev.evaluate(["lyapunov-3in", PPO1], out_dir=str(tmp_path / "a"), **kw)
+    ev.evaluate(["lyapunov-3in", PPO1], sensing="scanner", out_dir=str(tmp_path / "b"), **kw)
     text = open(write_report(str(tmp_path / "b"), figures=False)).read()
     assert "Sensing: `scanner`." in text
     assert "ppo (layout 2, K=3, trained under ideal, reading the leader estimate)" in text

@@ -22,8 +22,9 @@ from auvform_env.sensing import SensingSpec
 
 V1 = dict(obs_layout=1)  # the shipped policies' env: the 15 floats of release 0.1
 
-POLICY_DIR = os.path.join(os.path.dirname(__file__), "..", "agents", "policies")
-SHIPPED = [os.path.join(POLICY_DIR, f) for f in ("ppo_velocity.npz", "residual_velocity.npz")]
+# the ppo and residual policies shipped in sessions 1-10, kept as fixtures of a file that predates layout 2
+DATA = os.path.join(os.path.dirname(__file__), "data")
+SHIPPED = [os.path.join(DATA, f) for f in ("layout1_ppo_velocity.npz", "layout1_residual_velocity.npz")]
 PPO = SHIPPED[0]
 
 
@@ -45,7 +46,8 @@ def _write(tmp_path, arrays, meta, name="p.npz"):
 
 @pytest.mark.parametrize("path", SHIPPED, ids=os.path.basename)
 def test_shipped_policies_load_strictly(path):
-    """The shipped files predate layout 2 (no n_neighbours, no sensing): layout 1, trained under ideal sensing."""
+    """Files that predate layout 2 (no n_neighbours, no sensing; the ppo and residual shipped until session 10):
+    layout 1, trained under ideal sensing."""
     _, meta = _arrays(path)
     assert "n_neighbours" not in meta and "sensing" not in meta and meta["obs_layout_version"] == 1
     pol = NumpyPolicy.load(path, config=EnvConfig(**V1))
@@ -281,7 +283,7 @@ def _one_line(exc):
 
 
 def test_layout_mismatch_refused_naming_both_and_the_fix(tmp_path):
-    with pytest.raises(ValueError) as exc:  # a layout-1 file (the shipped PPO) on the default layout-2 env
+    with pytest.raises(ValueError) as exc:  # a layout-1 file (the PPO of sessions 1-10) on the default layout-2 env
         NumpyPolicy.load(PPO, config=EnvConfig())
     msg = _one_line(exc)
     assert "reads observation layout 1 (15 floats) but the env's is layout 2 with 3 neighbours (37 floats)" in msg

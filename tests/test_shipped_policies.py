@@ -10,7 +10,7 @@ from agents.evaluate import evaluate
 
 # controller -> stated F1@realistic steady RMS (m), agents/policies/README.md and the top-level README; the
 # residual-safe policy, trained under the CBF filter, runs under it (docs/results/safety.md)
-STATED = {"ppo": 0.0936, "ppo-f1": 0.0182, "residual": 0.000449, "residual-safe+cbf": 0.000449}
+STATED = {"ppo": 0.0286, "ppo-f1": 0.0182, "residual": 0.000489, "residual-safe+cbf": 0.000449}
 TOLERANCE = 0.10  # relative
 
 

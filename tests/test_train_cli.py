@@ -252,16 +252,26 @@ def test_numbers_are_written_as_before():
 
 
 def test_the_makefile_policies_commands_parse():
+    """`make policies`: every training command parses (the Makefile's own variables expanded), ppo and residual on
+    layout 2 with the one nearest other follower (session 11), residual-safe under the filter, and both recipes."""
+    import re
     import shlex
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     text = open(os.path.join(root, "Makefile")).read().replace("\\\n", " ")
+    variables = dict(re.findall(r"^([A-Z0-9_]+) :?= (.*)$", text, flags=re.M))
+    text = re.sub(r"\$\(([A-Z0-9_]+)\)", lambda m: variables.get(m.group(1), m.group(0)), text)
     commands = [line.split("-m agents.train", 1)[1] for line in text.splitlines() if "-m agents.train" in line]
-    assert len(commands) == 4
-    for cmd in commands:
-        cfg = tr.parse_args(shlex.split(cmd)).config
+    assert len(commands) == 5
+    cfgs = [tr.parse_args(shlex.split(cmd)).config for cmd in commands]
+    for cmd, cfg in zip(commands, cfgs):
         assert cfg.total_timesteps >= 1_000_000 and cfg.action_repeat == 5 and cfg.out_dir.startswith("runs/"), cmd
-    assert cfg.residual and cfg.random_options["mass_factor_range"] == [1.0, 16.0]
+    ppo, residual, safe = cfgs[:3], cfgs[3], cfgs[4]
+    for cfg in (*ppo, residual):
+        assert (cfg.obs_layout, cfg.n_neighbours, cfg.neighbours) == (2, 1, "followers")
+    assert residual.residual and residual.seed == 1 and residual.random_options["mass_factor_range"] == [1.0, 16.0]
+    assert safe.residual and safe.safety_filter == "cbf" and safe.random_options == residual.random_options
+    assert "agents/recipes/ppo_f1.sh 0" in text and "agents/recipes/ppo_sensed.sh 0" in text
 
 
 def test_the_ppo_f1_recipe_command_parses():
