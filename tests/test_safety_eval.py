@@ -22,9 +22,15 @@ def test_cbf_suffix_removes_the_disturbance_collisions_and_reports_cost():
     assert plain["filter_rate"] == 0.0
 
 
-def test_cbf_suffix_on_a_layout_1_policy_and_its_errors():
+def test_cbf_suffix_on_a_policy_and_its_errors():
+    import os
+
     cfg = EnvConfig(limits="realistic")
+    # the shipped ppo (session 11): layout 2, its env's K = 2 nearest, of which the network reads the one follower
     b = make_controller("ppo+cbf", cfg)
+    assert b.safety_filter == "cbf" and (b.layout.version, b.layout.n_neighbours) == (2, 2) and b.name == "ppo+cbf"
+    old = os.path.join(os.path.dirname(__file__), "data", "layout1_ppo_velocity.npz")
+    b = make_controller("ppo+cbf=" + old, cfg)  # a layout-1 file: the filter perceives every vehicle all the same
     assert b.safety_filter == "cbf" and b.layout.version == 1 and b.name == "ppo+cbf"
     with pytest.raises(ValueError, match="velocity"):
         make_controller("lyapunov-3in+cbf", EnvConfig(action_mode="force"))
