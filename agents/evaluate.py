@@ -24,25 +24,24 @@ seed moves every follower's start uniformly within a disk of that radius (headin
 :func:`perturb_start`), the same way for every scenario, so seeds give different, paired
 episodes. ``random`` and ``random-N`` also draw the scenario itself from the seed.
 
-Sensing and observation layouts. Every controller runs under the evaluation's ``sensing`` (``--sensing``
-ideal | scanner | acoustic | scanner+acoustic, parameters by ``--sensing-option KEY=VALUE``,
-:mod:`agents.sensing_options`) on the same seeded scenarios (the sensors' noise and losses are drawn from the
-episode's seed, so they are paired too), each in an env of *its own* observation layout: the Lyapunov brains
-layout 2 with ``--n-neighbours`` K (default 3), a policy file its file's layout (the shipped ``ppo`` and
-``residual`` are layout 1: 15 floats). A policy trained under another sensing than the evaluation's runs anyway
-(that is the robustness test) and its rows say what it was trained under. A policy trained under *ideal*
-sensing, evaluated under sensing, reads by default (``--policy-input estimated``) what the three-input law
-acts on: the leader estimate of :class:`baselines.estimators.LeaderEstimator`, dead-reckoned over the
-information's age and filtered from the scans, as layout 1's 15 entries, in a layout-2 env (K = ``--n-neighbours``
-for a layout-1 network), and a residual's law and network read the same estimate
-(:meth:`agents.policy.NumpyPolicy.estimating`). Its network never saw held poses and zero leader velocities,
-and on them the shipped residual is 2.5x worse than its own law (F1 under the scanner: 0.41 against 0.16 m;
-on the estimate 0.16 m). ``--policy-input raw`` feeds the sensed values as they are. A policy trained under
-a sensing reads what it was trained on: the observation, or the estimate if it was trained on that (``auvform
-train --policy-input estimated``, recorded in its file; e.g. ``ppo-sensed``). Scores come from the true state,
-whatever the sensing. Rows record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``,
-``n_neighbours``, ``trained_sensing``, ``trained_sensing_options`` and ``policy_input`` ("estimated" or
-"observed" for a policy, "" for the Lyapunov brains; :data:`agents.results.ROW_FIELDS`).
+Sensing and observation layouts. Every controller runs under the evaluation's ``sensing`` (``--sensing`` ideal |
+scanner | acoustic | scanner+acoustic, parameters by ``--sensing-option KEY=VALUE``, :mod:`agents.sensing_options`)
+on the same seeded scenarios (the sensors' noise and losses are drawn from the episode's seed, so they are paired
+too), each in an env of *its own* observation layout: the Lyapunov brains layout 2 with ``--n-neighbours`` K
+(default 3), a policy file its file's layout (every shipped policy is layout 2 since session 11; a file of release
+0.1 is layout 1, 15 floats). A policy trained under another sensing than the evaluation's runs anyway (that is the
+robustness test) and its rows say what it was trained under. A policy trained under *ideal* sensing, evaluated under
+sensing, reads by default (``--policy-input estimated``) what the three-input law acts on: the leader estimate of
+:class:`baselines.estimators.LeaderEstimator`, dead-reckoned over the information's age and filtered from the scans,
+as layout 1's 15 entries, in a layout-2 env (K = ``--n-neighbours`` for a layout-1 network), and a residual's law
+and network read the same estimate (:meth:`agents.policy.NumpyPolicy.estimating`). Its network never saw held poses
+and zero leader velocities, and on them the layout-1 residual was 2.5x worse than its own law (F1 under the scanner:
+0.41 against 0.16 m; on the estimate 0.16 m). ``--policy-input raw`` feeds the sensed values as they are. A policy
+trained under a sensing reads what it was trained on: the observation, or the estimate if it was trained on that
+(``auvform train --policy-input estimated``, recorded in its file; e.g. ``ppo-sensed``). Scores come from the true
+state, whatever the sensing. Rows record ``sensing``, ``sensing_options`` (non-default parameters), ``obs_layout``,
+``n_neighbours``, ``trained_sensing``, ``trained_sensing_options`` and ``policy_input`` ("estimated" or "observed"
+for a policy, "" for the Lyapunov brains; :data:`agents.results.ROW_FIELDS`).
 
 User errors (bad seeds, unknown controllers or scenarios, an ``--out`` that is a file or not
 writable, a negative ``--init-noise``, a non-positive ``--duration``, an unknown ``--sensing``, a bad

@@ -13,7 +13,7 @@ Arrays: ``W0, b0, W1, b1, ...`` (hidden layers, ``W`` of shape (out, in) as torc
 Layout and sensing. ``meta`` records the observation layout of the env trained on
 (:meth:`auvform_env.perceive.ObsLayout.describe`: ``obs_layout_version``, ``n_neighbours``, ``obs_dim``,
 ``obs_names``) and the sensing it was trained under (``sensing``: :func:`agents.sensing_options.to_json`).
-A file without ``n_neighbours`` / ``sensing`` (release 0.1, e.g. the shipped ``agents/policies/*.npz``, layout 1)
+A file without ``n_neighbours`` / ``sensing`` (release 0.1, e.g. ``tests/data/layout1_*.npz``, layout 1)
 means 0 neighbours and ``"ideal"``. The network's input size is the file's own ``obs_dim``.
 
 :meth:`NumpyPolicy.load` is strict: before anything is decompressed it reads the zip directory and

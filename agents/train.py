@@ -7,7 +7,7 @@
     python -m agents.train --residual --log-std-init -1 --total-timesteps 1000000 --out runs/residual
     python -m agents.train --scenario-file my_formation.toml --out runs/mine   # a scenario from a TOML file
     python -m agents.train --sensing scanner+acoustic --n-neighbours 3 --out runs/sensed   # under sensing
-    python -m agents.train --obs-layout 1 --init-from runs/ppoFT1 ...   # the 15 floats of the shipped policies
+    python -m agents.train --obs-layout 1 --init-from runs/ppoFT1 ...   # the 15 floats of release 0.1's policies
     python -m agents.train --algorithm mappo --out runs/mappo           # a centralised critic (agents.algorithms)
     python -m agents.train --engine rllib --num-env-runners 4 ...       # Ray RLlib (the rllib extra)
 
