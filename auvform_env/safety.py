@@ -682,14 +682,41 @@ def _reveal(m, ts, s_msg, s_msg_t, s_msg_a, b, j):
     s_msg_t[b, j] = ts
 
 
+@inlined
+def _message_row(m, tau, revealed, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, k0r):
+    """The row of the leader dead-reckoned from its last message m of age tau (module docstring, "Leader by
+    message"): its distance D + min(0.5 a tau^2, msg_margin_max_m), a = max(msg_accel, msg_accel_gain x the
+    ``revealed`` acceleration), with that distance's derivatives. Returns the leader (d, w, a in the follower's
+    frame) and :func:`_barrier_row`'s (a_0, a_1, rhs, psi_1)."""
+    dx, dy, wu, wv, ax, ay = _message_leader(m, tau, x, y_, phi, u, v)
+    acc = max(rec.msg_acc, rec.msg_gain * revealed)
+    dm, dmd, dmdd = 0.5 * acc * tau * tau, acc * tau, acc
+    if dm >= rec.msg_dmax:
+        dm, dmd, dmdd = rec.msg_dmax, 0.0, 0.0
+    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist + dm, rec, k1, k0, k1r, k0r, dmd, dmdd)
+    return dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1
+
+
+@inlined
+def _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1):
+    """Store row m of the QP (unit-normalised: violations in action units) and its vehicle; skip a row with no
+    command direction (on top of each other). Returns (rows now, this row closes faster than psi_1 >= 0 allows,
+    the nominal (n0, n1) violates it)."""
+    na = math.sqrt(a0 * a0 + a1 * a1)
+    if na <= 0.0:
+        return m, False, False
+    A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na
+    nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
+    rid[m] = vid
+    return m + 1, psi1 < 0.0, A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
+
+
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
             msg_sent, msg_age, have_msg, use_msg, n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
-    :class:`FilterState` of the neighbour-acceleration estimates (used when ``estimate``); active/corr/
-    infeasible: (B, N) outputs. ``use_msg``: add the leader dead-reckoned from the last message msg (B, N, 6),
-    sent at msg_sent (B, N), of age msg_age (B, N), where have_msg (B, N) (module docstring, "Leader by
-    message")."""
+    :class:`FilterState`; active/corr/infeasible: (B, N) outputs. ``use_msg``: add the leader dead-reckoned from
+    the last message msg (B, N, 6), sent at msg_sent, aged msg_age, where have_msg (module docstring)."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
     # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
@@ -716,9 +743,8 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     _track_authority(s_own, s_own_t, s_theta, b, j, u, v, r, aux, tb, dt, plant)
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
-                m = 0
-                violated = False
-                closing = False  # some vehicle closes faster than the velocity-level condition allows
+                # closing: some vehicle closes faster than the velocity-level condition allows
+                m, violated, closing = 0, False, False
                 ob = nb_obs[b, j]
                 for k in range(K):
                     q = NB0 + NBW * k
@@ -733,34 +759,16 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     if estimate and vid == 0:
                         ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
                     a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
-                    na = math.sqrt(a0 * a0 + a1 * a1)
-                    if na <= 0.0:  # on top of each other: no command direction helps
-                        continue
-                    A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na  # unit rows: violations in action units
-                    closing = closing or psi1 < 0.0
-                    nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
-                    rid[m] = vid
-                    violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
-                    m += 1
+                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
+                    closing, violated = closing or cl, violated or vi
                 if use_msg and have_msg[b, j]:
                     if msg_sent[b, j] != s_msg_t[b, j]:  # a new message: how far the last one's reckoning missed
                         _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
-                    tau = msg_age[b, j]
-                    dx, dy, wu, wv, ax, ay = _message_leader(msg[b, j], tau, y[b, o], y[b, o + 1], phi, u, v)
-                    acc = max(rec.msg_acc, rec.msg_gain * s_msg_a[b, j])
-                    dm, dmd, dmdd = 0.5 * acc * tau * tau, acc * tau, acc
-                    if dm >= rec.msg_dmax:
-                        dm, dmd, dmdd = rec.msg_dmax, 0.0, 0.0
-                    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist + dm, rec, k1, k0, k1r,
-                                                     k0r, dmd, dmdd)  # fmt: skip
-                    na = math.sqrt(a0 * a0 + a1 * a1)
-                    if na > 0.0:
-                        A[m, 0], A[m, 1], bb[m] = a0 / na, a1 / na, rhs / na
-                        closing = closing or psi1 < 0.0
-                        nbr[m, 0], nbr[m, 1], nbr[m, 2], nbr[m, 3], nbr[m, 4], nbr[m, 5] = dx, dy, wu, wv, ax, ay
-                        rid[m] = 0
-                        violated = violated or A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
-                        m += 1
+                    dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _message_row(
+                        msg[b, j], msg_age[b, j], s_msg_a[b, j], y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1, k0,
+                        k1r, k0r)  # fmt: skip
+                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
+                    closing, violated = closing or cl, violated or vi
                 s_phi[b, j] = phi
                 active[b, j] = violated
                 infeasible[b, j] = False
