@@ -293,6 +293,15 @@ def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
     return np.clip(base + corr, -1.0, 1.0).astype(np.float32)
 
 
+def outside_envelope(x, obs_mean, obs_var, obs_eps, obs_clip, n: int = 15) -> np.ndarray:
+    """(M,) bool: rows of the network input ``x`` (M, D) whose own-state part (the first ``n`` entries, layout
+    1's: the follower's Eq. 24 error, its velocities and the leader's) reaches the normaliser's clip in some entry,
+    |x - mean| / sqrt(var + eps) >= clip: a state the training never visited closely enough for the normaliser to
+    tell it from its neighbours (the clip is 10 training standard deviations)."""
+    z = (np.asarray(x, float)[:, :n] - obs_mean[:n]) / np.sqrt(obs_var[:n] + obs_eps)
+    return np.abs(z).max(axis=1) >= obs_clip
+
+
 def estimated_input(obs, est, net_layout) -> np.ndarray:
     """The network input of observations ``obs`` (M, >= 19, layout 2) read through the leader estimate ``est``
     (:class:`~baselines.estimators.Estimate` of the same rows): layout 1's 15 entries of the estimated leader
@@ -564,8 +573,14 @@ class NumpyPolicy:
         (:func:`~baselines.estimators.estimated_observation`), then, for a layout-2 network, ideal sensing's
         ages and flags (0, 0, 1, 1) and the sensed neighbour block as it is; a residual's gate reads the
         estimated error, and its law the same estimate (one estimator). A follower with no leader pose yet gets
-        the zero action, as the law commands zero velocity. Under ideal sensing nothing changes: use
-        :meth:`bind`. Returns self, bound to the layout-2 config.
+        the zero action, as the law commands zero velocity. A residual adds its correction only inside its
+        training envelope (:func:`outside_envelope`; outside it the action is the law's): a message that corrects
+        the leader estimate by metres puts the follower at once in a state of several metres' error and a large
+        heading error, where the ideal-trained residual never was. Measured under "acoustic" on F3-1@none seed 4:
+        after such a jump the residual cancelled most of the law's saturated yaw rate and the follower ran to
+        11.7 m from its slot (the law alone: 0.26 m). Under ideal sensing nothing changes (use :meth:`bind`;
+        the rule is not applied there: on issue 12's 300-episode ideal table it would move no cell's mean by
+        more than 1e-3 relative). Returns self, bound to the layout-2 config.
         """
         import dataclasses
 
@@ -632,6 +647,9 @@ class NumpyPolicy:
         else:
             a = self.policy_action(self.normalize(x))
         if self.residual:
+            if self.estimated:  # under sensing: no correction outside the training envelope (estimating())
+                a = np.where(outside_envelope(x, self.obs_mean, self.obs_var, self.obs_eps, self.obs_clip)[:, None],
+                             0.0, a)  # fmt: skip
             a = residual_action(base, a, self.residual_scale, x, self.residual_gate)
         if self.estimated:
             a = np.where(est.hold[:, None], 0.0, a)  # no leader pose yet: stop and wait, as the law does
@@ -643,4 +661,4 @@ class NumpyPolicy:
 
 
 __all__ = ["export_policy", "NumpyPolicy", "FORMAT", "validate_meta", "validate_arrays", "estimated_input",
-           "POLICY_INPUTS", "POLICY_NEIGHBOURS"]  # fmt: skip
+           "outside_envelope", "POLICY_INPUTS", "POLICY_NEIGHBOURS"]  # fmt: skip

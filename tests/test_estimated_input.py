@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from agents.evaluate import evaluate, load_policy, make_controller
-from agents.policy import NumpyPolicy
+from agents.policy import NumpyPolicy, outside_envelope, residual_action
 from auvform_env import parallel_env
 from auvform_env.config import EnvConfig
 from auvform_env.observe import OBS_HIGH, OBS_LOW
@@ -76,6 +76,7 @@ def test_under_sensing_the_network_reads_the_estimate(path):
     law = LyapunovFollower("three-input", config=pol.config)
     net = NumpyPolicy.load(path)  # the file as it is: no estimator of its own
     pol.reset(0)
+    n_outside = 0
     for t, obs in enumerate(_rollout_obs("scanner")):
         base, est = law.act_and_estimate(obs)
         a = pol.act(obs)
@@ -84,11 +85,71 @@ def test_under_sensing_the_network_reads_the_estimate(path):
             held = net.policy_action(net.normalize(x))
         want = held
         if net.residual:
-            from agents.policy import residual_action
-
-            want = residual_action(base, held, net.residual_scale, x, net.residual_gate)
+            out = outside_envelope(x, net.obs_mean, net.obs_var, net.obs_eps, net.obs_clip)
+            n_outside += int(out.sum())
+            want = residual_action(base, np.where(out[:, None], 0.0, held), net.residual_scale, x, net.residual_gate)
         want = np.where(est.hold[:, None], 0.0, want).astype(np.float32)
         np.testing.assert_array_equal(a, want)
+    if net.residual:  # the start transient leaves the envelope: both branches of the rule were compared
+        assert 0 < n_outside < 0.5 * 60 * 5, n_outside
+
+
+def _far_rows(pol, n=4):
+    """Layout-2 rows for ``pol``: the normaliser's mean (inside the envelope), and the same with e_x 10.5
+    training standard deviations out (outside), alternating."""
+    x = np.tile(pol.obs_mean[: pol.net_layout.dim], (n, 1))
+    x[1::2, 0] += 10.5 * np.sqrt(pol.obs_var[0] + pol.obs_eps)
+    return x
+
+
+def test_outside_envelope_is_the_normaliser_clip_on_the_own_state():
+    net = NumpyPolicy.load(RESIDUAL)
+    x = _far_rows(net)
+    np.testing.assert_array_equal(outside_envelope(x, net.obs_mean, net.obs_var, net.obs_eps, net.obs_clip),
+                                  [False, True, False, True])  # fmt: skip
+    sd = np.sqrt(net.obs_var[2] + net.obs_eps)
+    x[:, 2] = net.obs_mean[2] + np.array([-10.01, -9.99, 9.99, 10.01]) * sd
+    x[:, 0] = net.obs_mean[0]
+    np.testing.assert_array_equal(outside_envelope(x, net.obs_mean, net.obs_var, net.obs_eps, net.obs_clip),
+                                  [True, False, False, True])  # fmt: skip
+    wide = np.hstack([np.tile(net.obs_mean, (2, 1)), np.full((2, 4), 1e6)])  # beyond entry 15: not read
+    assert not outside_envelope(wide, np.r_[net.obs_mean, np.zeros(4)], np.r_[net.obs_var, np.ones(4)],
+                                net.obs_eps, net.obs_clip).any()  # fmt: skip
+
+
+def test_under_sensing_a_residual_outside_its_envelope_is_the_law_and_under_ideal_it_is_not():
+    """The rule of ``NumpyPolicy.estimating``: with the leader estimate put far from the follower (rows 1, 3:
+    e_x 30 standard deviations out), the residual's action is the law's exactly; inside it (rows 0, 2) the
+    correction is added. Under ideal sensing the same policy keeps its correction everywhere."""
+    pol = load_policy(RESIDUAL, EnvConfig(sensing="acoustic"))
+    assert pol.estimated and pol.residual
+    obs = np.repeat(_rollout_obs("acoustic", steps=150)[-1][:1], 4, axis=0)  # 3 s in: a message was received
+    law = LyapunovFollower("three-input", config=pol.config)
+    base, est = law.act_and_estimate(obs)
+    assert not est.hold.any()
+    far = est._replace(ex=est.ex + np.array([0.0, 30.0, 0.0, 30.0]) * np.sqrt(pol.obs_var[0]))
+    x = estimated_observation(obs, far)
+    out = outside_envelope(x, pol.obs_mean, pol.obs_var, pol.obs_eps, pol.obs_clip)
+    np.testing.assert_array_equal(out, [False, True, False, True])
+    base = np.array([[0.2, -0.1, 0.3], [1.0, 1.0, 1.0], [-0.4, 0.5, 0.0], [-1.0, 0.2, -1.0]])
+    pol._baseline.act_and_estimate = lambda o: (base, far)  # the law's part, fixed: the rule is what is tested
+    pol.reset(0)
+    a = pol.act(obs)
+    net = NumpyPolicy.load(RESIDUAL)
+    learned = net.policy_action(net.normalize(x))
+    np.testing.assert_array_equal(a[1::2], base[1::2].astype(np.float32))
+    want = residual_action(base, learned, net.residual_scale, x, net.residual_gate)
+    np.testing.assert_array_equal(a[::2], want[::2])
+    assert np.abs(a[::2] - base[::2]).max() > 1e-3  # inside, the correction is there
+    # ideal sensing: the same far rows keep the learned correction
+    ideal = load_policy(RESIDUAL, EnvConfig(obs_layout=1))
+    assert not ideal.estimated
+    ideal.reset(0)
+    a = ideal.act(x)
+    law1 = LyapunovFollower("three-input", config=EnvConfig(obs_layout=1)).act(x)
+    np.testing.assert_array_equal(a, residual_action(law1, net.policy_action(net.normalize(x)), net.residual_scale,
+                                                     x, net.residual_gate))  # fmt: skip
+    assert np.abs(a[1::2] - law1[1::2]).max() > 1e-3
 
 
 def test_estimating_refuses_what_it_cannot_do(tmp_path):
