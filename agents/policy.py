@@ -579,8 +579,11 @@ class NumpyPolicy:
         heading error, where the ideal-trained residual never was. Measured under "acoustic" on F3-1@none seed 4:
         after such a jump the residual cancelled most of the law's saturated yaw rate and the follower ran to
         11.7 m from its slot (the law alone: 0.26 m). Under ideal sensing nothing changes (use :meth:`bind`;
-        the rule is not applied there: on issue 12's 300-episode ideal table it would move no cell's mean by
-        more than 1e-3 relative). Returns self, bound to the layout-2 config.
+        the rule is not applied there: on issue 12's 300-episode ideal table it would hold on 2.3 % of
+        follower-steps, in start transients, and move no cell's mean by more than 4e-4 relative). Under sensing
+        it holds on about 10 % of follower-steps under "acoustic". Training does not apply it (the sb3 and
+        RLlib wrappers add the correction everywhere): a residual trained under sensing runs here under a rule
+        its training did not have. Returns self, bound to the layout-2 config.
         """
         import dataclasses
 
