@@ -211,3 +211,17 @@ def test_evaluation_cli_takes_policy_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "argument --policy-input: invalid choice: 'bogus' (choose from 'estimated', 'raw')" in err
 
+
+
+def test_under_acoustic_the_shipped_residual_follows_the_law_after_a_message_jump():
+    """F3-1@none seed 4 under "acoustic": a message at 51.1 s moves the leader estimate by 4.7 m. Without the
+    envelope rule the shipped residual then cancelled the law's yaw rate, `residual+cbf` ended at 6.1 m steady
+    RMS and the unfiltered residual collided; with it both stay within 10 % of `lyapunov-3in+cbf` (2.07 m)."""
+    rows = evaluate(["lyapunov-3in+cbf", "residual+cbf", "residual"], ["F3-1@none"], [4], init_noise=0.5,
+                    sensing="acoustic")  # fmt: skip
+    got = {r["controller"]: r for r in rows}
+    assert not any(r["collision"] or r["terminated_early"] for r in rows), rows
+    law = got["lyapunov-3in+cbf"]["steady_rms_m"]
+    assert 1.0 < law < 3.0, law  # the law itself is metres off: the leader is known by modem only
+    for c in ("residual+cbf", "residual"):
+        assert got[c]["steady_rms_m"] <= 1.1 * law, (c, got[c]["steady_rms_m"], law)
