@@ -649,13 +649,21 @@ def _detour(n0, n1, A, b, m, nbr, rid, u, v, b_, j, tb, dt, rec, s_det, s_det_t,
 
 
 @inlined
+def _reckon(msg, tau):
+    """The earth-frame position (x, y) and heading change dth of the leader dead-reckoned for tau from its message
+    msg = (x, y, phi, u, v, r) under the message's constant twist (:func:`~auvform_env.dynamics.twist_arc`)."""
+    ddx, ddy, dth = twist_arc(msg[3], msg[4], msg[5], tau)
+    c, s = math.cos(msg[2]), math.sin(msg[2])
+    return msg[0] + c * ddx - s * ddy, msg[1] + s * ddx + c * ddy, dth
+
+
+@inlined
 def _message_leader(msg, tau, x, y_, phi, u, v):
     """The leader dead-reckoned from the last message (module docstring, "Leader by message"): its position,
     velocity and acceleration relative to the follower at (x, y_, phi) moving at (u, v), in the follower's frame.
     msg = (x, y, phi, u, v, r) of the leader when sent (earth frame), tau its age (s)."""
-    ddx, ddy, dth = twist_arc(msg[3], msg[4], msg[5], tau)
-    c, s = math.cos(msg[2]), math.sin(msg[2])
-    ex, ey = msg[0] + c * ddx - s * ddy - x, msg[1] + s * ddx + c * ddy - y_
+    xl, yl, dth = _reckon(msg, tau)
+    ex, ey = xl - x, yl - y_
     c, s = math.cos(msg[2] + dth), math.sin(msg[2] + dth)
     vx, vy = c * msg[3] - s * msg[4], s * msg[3] + c * msg[4]  # the leader's earth velocity now
     c, s = math.cos(phi), math.sin(phi)
@@ -672,10 +680,8 @@ def _reveal(m, ts, s_msg, s_msg_t, s_msg_a, b, j):
     m."""
     T = ts - s_msg_t[b, j]
     if math.isfinite(T) and T > 0.0:
-        p = s_msg[b, j]
-        ddx, ddy, _ = twist_arc(p[3], p[4], p[5], T)
-        c, s = math.cos(p[2]), math.sin(p[2])
-        ex, ey = m[0] - (p[0] + c * ddx - s * ddy), m[1] - (p[1] + s * ddx + c * ddy)
+        xl, yl, _ = _reckon(s_msg[b, j], T)
+        ex, ey = m[0] - xl, m[1] - yl
         s_msg_a[b, j] = 2.0 * math.sqrt(ex * ex + ey * ey) / (T * T)
     for i in range(6):
         s_msg[b, j, i] = m[i]
@@ -835,6 +841,11 @@ def reset_filter_state(st: FilterState, idx) -> None:
     st.msg_a[idx] = 0.0
 
 
+# the kernel's message arguments when there is no message row: typed like the real ones, never indexed (no
+# per-step allocation)
+_NO_MESSAGES = (np.zeros((1, 1, 6)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool))
+
+
 def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
                     infeasible, adapt=False, aux=None, messages=None) -> None:  # fmt: skip
     """:func:`_filter` on every env; large batches on every numba thread (same result). ``adapt``: estimate each
@@ -847,8 +858,7 @@ def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec,
     if aux is None:
         aux, adapt = np.zeros((B, N + 1, 6)), False
     use_msg = messages is not None
-    msg, msg_sent, msg_age, have_msg = messages if use_msg else (np.zeros((B, N, 6)), np.zeros((B, N)),
-                                                                 np.zeros((B, N)), np.zeros((B, N), bool))  # fmt: skip
+    msg, msg_sent, msg_age, have_msg = messages if use_msg else _NO_MESSAGES  # never read when not use_msg
     (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), bool(adapt),
                                                           aux, float(dt), rec, plant, active, corr, infeasible, msg,
                                                           msg_sent, msg_age, have_msg, use_msg, threads)  # fmt: skip
