@@ -18,12 +18,13 @@ from ._jit import get_num_threads, kernel
 from .actions import check_actions
 from .config import EnvConfig
 from .global_state import global_state
+from .launch import PLAN_WIDTH, launch_plan
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
 from .perceive import ObsLayout, perception_buffers, sense_and_perceive
 from .random_family import random_scenario
-from .safety import filter_commands, filter_state, reset_filter_state, safety_rec
+from .safety import BACKUP_MAX_S, filter_commands, filter_state, reset_filter_state, safety_rec
 from .scenarios import Scenario, get_scenario
 from .sensing import RESERVE, Sensing
 from .world import MODE_FORCE, MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -134,6 +135,14 @@ class FormationBatch:
         out = self.sensing.out
         use = self._filter_on and msg_row
         self._leader_messages = (out.msg, out.msg_sent_t, out.msg_age, out.have_msg) if use else None
+        # under the scanner and acoustic modes the leader's row is its launch plan for the first seconds
+        # (safety.py, "Launch plan"); ideal sensing perceives it exactly and has no plan
+        self._plan_on = self._filter_on and self.sensing.active and config.cbf.launch_plan_s > 0
+        # the plan reaches the backup's longest horizon past its last period of use (twice launch_plan_s under
+        # acoustic sensing, waiting for a message from after the start)
+        self._plan_use = int(round(config.cbf.launch_plan_s / config.control_dt)) if self._plan_on else 0
+        n_plan = 2 * self._plan_use + int(np.ceil(BACKUP_MAX_S / config.control_dt)) if self._plan_on else 0
+        self._plan = np.zeros((B if self._plan_on else 0, n_plan, PLAN_WIDTH))
         mode = config.cbf.adapt_authority
         self._adapt = mode == "always" or (mode == "scanner" and config.sensing.scanner_on)
         # the random family keeps its slots this far apart at least (random_family.random_scenario)
@@ -243,6 +252,10 @@ class FormationBatch:
         self.done[idx] = False
         if self._filter_on:
             reset_filter_state(self.filter_memory, idx)
+        if self._plan_on:
+            c = self.config
+            self._plan[idx] = launch_plan([new[b] for b in idx], self._plan.shape[1], dt, c.substeps, c.rmap,
+                                          c.leader_recovery)  # fmt: skip
         if self.gains is None:
             s0 = self.scenarios[0]
             self.gains = gains_rec(s0.gains, self.config.rmap, self.config.leader_recovery)
@@ -275,10 +288,11 @@ class FormationBatch:
         if not prepare_actions(a, self._scale, u_in, clipped):
             raise ValueError("actions must be finite (got NaN or inf)")
         if self._filter_on:
+            plan = (self._plan, self.steps, self._plan_use) if self._plan_on else None
             filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
                             self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
                             self.filter_correction, self.filter_infeasible, self._adapt, self.aux,
-                            self._leader_messages)  # fmt: skip
+                            self._leader_messages, plan)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         # a new aux every period: info hands out views of it (forces, U1), which a strided copy took 3 % of a step

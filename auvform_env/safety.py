@@ -221,6 +221,9 @@ class CBFParams:
         last message under ``sensing="acoustic"`` (module docstring, "Leader by message"): "acoustic" (default)
         adds it, "never" leaves the leader out as before; its margin 0.5 a tau^2 up to msg_margin_max_m, a the
         larger of msg_accel and msg_accel_gain times the acceleration the last message revealed.
+    launch_plan_s (s): how long the leader's row is its launch plan under the scanner and acoustic modes
+        (module docstring, "Launch plan"; :mod:`auvform_env.launch`): 3 s, until the first message sent after
+        the start has arrived (sent at 2 s, delayed ~1 s); 0 turns it off. Not used under ideal sensing.
     """
 
     margin_m: float = 0.3
@@ -239,6 +242,7 @@ class CBFParams:
     msg_accel: float = 0.0
     msg_accel_gain: float = 1.5
     msg_margin_max_m: float = 2.5
+    launch_plan_s: float = 3.0
 
     def __post_init__(self):
         V.number(self, "margin_m", lo=0.0, hi=100.0, unit="m")
@@ -255,6 +259,7 @@ class CBFParams:
         V.number(self, "msg_accel", lo=0.0, hi=1e3, unit="m/s^2")
         V.number(self, "msg_accel_gain", lo=0.0, hi=1e3, unit="")
         V.number(self, "msg_margin_max_m", lo=0.0, hi=100.0, unit="m")
+        V.number(self, "launch_plan_s", lo=0.0, hi=60.0, unit="s")
         if self.leader_messages not in LEADER_MESSAGES:
             raise ValueError(f"cbf leader_messages must be one of {list(LEADER_MESSAGES)}, "
                              f"got {self.leader_messages!r}")
@@ -273,7 +278,7 @@ class CBFParams:
         allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
                    "backup_horizon_s", "adapt_authority", "margin_scanner_m", "detour_after_s",
                    "detour_speed", "detour_max_s", "leader_messages", "msg_accel", "msg_accel_gain",
-                   "msg_margin_max_m"]
+                   "msg_margin_max_m", "launch_plan_s"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -478,14 +483,16 @@ def _axis_box(vel, g, s, vmax, fmax, mass, K):
 
 BACKUP_DT = 0.02  # s: the backup's prediction step
 BACKUP_MAX_S = 3.0  # s: the longest horizon (authority estimated low)
+BACKUP_STEPS = int(BACKUP_MAX_S / BACKUP_DT + 0.5)  # the most prediction steps
 
 
 @jitable
-def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th):
+def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th, fut, q):
     """Least predicted distance to the m perceived vehicles nbr[k] = (d_x, d_y, w_u, w_v, a_x, a_y) (the follower's
     frame now) over ``rec.horizon`` when the follower holds (u_c, v_c, r_c): the follower under the nominal
     velocity loop nu' = K (V_c - nu) (Eq. 17) and Eq. 1, every other vehicle at its perceived velocity and
-    acceleration (Euler steps of BACKUP_DT)."""
+    acceleration (Euler steps of BACKUP_DT); row q (-1: none) is instead at fut[i - 1] (its planned positions
+    in the follower's frame now, module docstring "Launch plan") for the first len(fut) steps i."""
     px = py = 0.0
     c, s = 1.0, 0.0  # the heading's cos/sin, rotated step by step (no transcendental call per step)
     uu, vv, rr = u, v, r
@@ -504,21 +511,30 @@ def _predicted_clearance(uc, vc, rc, u, v, r, nbr, m, rec, th):
         tt = i * BACKUP_DT
         for k in range(m):
             # the other's displacement relative to the follower's starting frame, minus the follower's own
-            ex = nbr[k, 0] + (nbr[k, 2] + u) * tt + 0.5 * nbr[k, 4] * tt * tt - px
-            ey = nbr[k, 1] + (nbr[k, 3] + v) * tt + 0.5 * nbr[k, 5] * tt * tt - py
+            if k == q and i <= fut.shape[0]:
+                ex, ey = fut[i - 1, 0] - px, fut[i - 1, 1] - py
+            else:
+                ex = nbr[k, 0] + (nbr[k, 2] + u) * tt + 0.5 * nbr[k, 4] * tt * tt - px
+                ey = nbr[k, 1] + (nbr[k, 3] + v) * tt + 0.5 * nbr[k, 5] * tt * tt - py
             best = min(best, math.sqrt(ex * ex + ey * ey))
     return best
 
 
 @jitable
 def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th=1.0):
+    """The backup (module docstring, "Backup") without a planned row: :func:`_backup`."""
+    return _backup(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th, np.empty((0, 2)), -1, rec.r_safe)
+
+
+@jitable
+def _backup(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th, fut, q, keep):
     """The backup (module docstring, "Backup"), predicting with authority ``th``: the QP's point (x0, x1) with the
     nominal yaw rate if its predicted clearance exceeds the safety radius, else the command of the largest
     predicted clearance among the box's corners, edge midpoints and centre (surge, sway) times yaw rate -max, 0,
-    +max (27; ties: the QP's point, then the first in that order). Returns (x0, x1, r_c, clearance) in normalised
-    surge/sway units and rad/s."""
-    best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec, th)
-    if best > rec.r_safe:
+    +max (27; ties: the QP's point, then the first in that order); row q predicted by fut
+    (:func:`_predicted_clearance`). Returns (x0, x1, r_c, clearance) in normalised surge/sway units and rad/s."""
+    best = _predicted_clearance(x0 * rec.s_u, x1 * rec.s_v, rc_nom, u, v, r, nbr, m, rec, th, fut, q)
+    if best > keep:
         return x0, x1, rc_nom, best
     bx0, bx1, brc = x0, x1, rc_nom
     rmax = min(rec.s_r, rec.v_r)
@@ -528,7 +544,7 @@ def backup_command(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th=
             cv = lo1 if iv == 0 else (hi1 if iv == 2 else min(max(0.0, lo1), hi1))
             for ir in range(3):
                 cr = (ir - 1) * rmax
-                d = _predicted_clearance(cu * rec.s_u, cv * rec.s_v, cr, u, v, r, nbr, m, rec, th)
+                d = _predicted_clearance(cu * rec.s_u, cv * rec.s_v, cr, u, v, r, nbr, m, rec, th, fut, q)
                 if d > best:
                     best, bx0, bx1, brc = d, cu, cv, cr
     return bx0, bx1, brc, best
@@ -704,6 +720,41 @@ def _message_row(m, tau, revealed, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, 
 
 
 @inlined
+def _plan_row(p, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, k0r):
+    """The row of the leader of the launch plan p = (x, y, vx, vy, ax, ay) (earth frame; module docstring,
+    "Launch plan") for the follower at (x, y_, phi) moving at (u, v): returns the leader (d, w, a in the
+    follower's frame, a clipped to ACCEL_CLIP as an estimated one) and :func:`_barrier_row`'s (a_0, a_1, rhs,
+    psi_1)."""
+    c, s = math.cos(phi), math.sin(phi)
+    ex, ey = p[0] - x, p[1] - y_
+    wx, wy = p[2] - (c * u - s * v), p[3] - (s * u + c * v)
+    ax, ay = p[4], p[5]
+    an = math.sqrt(ax * ax + ay * ay)
+    if an > ACCEL_CLIP:
+        ax, ay = ax * ACCEL_CLIP / an, ay * ACCEL_CLIP / an
+    dx, dy, wu, wv = c * ex + s * ey, -s * ex + c * ey, c * wx + s * wy, -s * wx + c * wy
+    fx, fy = c * ax + s * ay, -s * ax + c * ay
+    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, fx, fy, u, v, r, dist, rec, k1, k0, k1r, k0r)
+    return dx, dy, wu, wv, fx, fy, a0, a1, rhs, psi1
+
+
+@inlined
+def _plan_ahead(plan, b, k, x, y_, phi, dt, fut):
+    """fut[i - 1] = the planned leader plan[b] at BACKUP_DT i after period k (the nearest period), in the frame of
+    the follower at (x, y_, phi); as far as the plan reaches. Returns how many."""
+    c, s = math.cos(phi), math.sin(phi)
+    nf = 0
+    for i in range(1, fut.shape[0] + 1):
+        kk = k + int(i * BACKUP_DT / dt + 0.5)
+        if kk >= plan.shape[1]:
+            break
+        ex, ey = plan[b, kk, 0] - x, plan[b, kk, 1] - y_
+        fut[i - 1, 0], fut[i - 1, 1] = c * ex + s * ey, -s * ex + c * ey
+        nf = i
+    return nf
+
+
+@inlined
 def _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1):
     """Store row m of the QP (unit-normalised: violations in action units) and its vehicle; skip a row with no
     command direction (on top of each other). Returns (rows now, this row closes faster than psi_1 >= 0 allows,
@@ -718,11 +769,12 @@ def _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid,
 
 
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
-            msg_sent, msg_age, have_msg, use_msg, n_chunks):  # fmt: skip
+            msg_sent, msg_age, have_msg, use_msg, plan, steps, plan_use, use_plan, n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
     :class:`FilterState`; active/corr/infeasible: (B, N) outputs. ``use_msg``: add the leader dead-reckoned from
-    the last message msg (B, N, 6), sent at msg_sent, aged msg_age, where have_msg (module docstring)."""
+    the last message msg (B, N, 6), sent at msg_sent, aged msg_age, where have_msg; ``use_plan``: the leader's row
+    is plan[b, steps[b]] (B, P, 6) while steps[b] < plan_use <= P (module docstring, "Launch plan")."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
     # unpacked before the prange: numba's parfor pass drops writes to arrays reached through a NamedTuple
@@ -739,6 +791,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
         best = np.empty(5)
         nbr = np.empty((K + 1, 6))  # the rows' vehicles, for the backup
         rid = np.empty(K + 1, np.int64)  # and their ids, for a detour
+        fut = np.empty((BACKUP_STEPS, 2))  # the planned leader over the backup's horizon
         for b in range(c * B // n_chunks, (c + 1) * B // n_chunks):
             tb = t[b]
             for j in range(n):
@@ -750,7 +803,13 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
                 # closing: some vehicle closes faster than the velocity-level condition allows
-                m, violated, closing = 0, False, False
+                m, violated, closing, q_plan, plan_closing = 0, False, False, -1, False
+                if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:
+                    # a new message: how far the last one's reckoning missed (also under the plan, for after it)
+                    _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+                planned = False
+                if use_plan:  # under acoustic sensing, until a message from after the start (docstring)
+                    planned = steps[b] < plan_use or (use_msg and not s_msg_t[b, j] > 0.0 and steps[b] < 2 * plan_use)
                 ob = nb_obs[b, j]
                 for k in range(K):
                     q = NB0 + NBW * k
@@ -762,14 +821,21 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     # loop between neighbours that oscillates (measured on F2-2: corrections of 2-4 m/s)
                     ax = ay = 0.0
                     vid = nb_id[b, j, k]
+                    if planned and vid == 0:
+                        continue  # the plan's row below stands for the scanned leader
                     if estimate and vid == 0:
                         ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
                     a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
                     m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
                     closing, violated = closing or cl, violated or vi
-                if use_msg and have_msg[b, j]:
-                    if msg_sent[b, j] != s_msg_t[b, j]:  # a new message: how far the last one's reckoning missed
-                        _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+                if planned:
+                    dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _plan_row(plan[b, steps[b]], y[b, o], y[b, o + 1], phi,
+                                                                          u, v, r, rec.dist, rec, rec.k1, rec.k0,
+                                                                          rec.k1_rec, rec.k0_rec)
+                    q_plan = m
+                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
+                    closing, violated, plan_closing = closing or cl, violated or vi, cl
+                elif use_msg and have_msg[b, j]:
                     dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _message_row(
                         msg[b, j], msg_age[b, j], s_msg_a[b, j], y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1, k0,
                         k1r, k0r)  # fmt: skip
@@ -781,18 +847,28 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 corr[b, j] = 0.0
                 if not violated:
                     s_det[b, j], s_stall[b, j] = -1, 0.0
-                    continue  # a no-op, bit for bit
+                    if not (plan_closing and rec.horizon > 0.0):
+                        continue  # a no-op, bit for bit
                 lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
-                if rec.dt_after > 0.0:
-                    n0, n1 = _detour(n0, n1, A, bb, m, nbr, rid, u, v, b, j, tb, dt, rec, s_det, s_det_t, s_stall,
-                                     s_side)  # fmt: skip
-                x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
+                if violated:
+                    if rec.dt_after > 0.0:
+                        n0, n1 = _detour(n0, n1, A, bb, m, nbr, rid, u, v, b, j, tb, dt, rec, s_det, s_det_t,
+                                         s_stall, s_side)  # fmt: skip
+                    x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
+                else:  # the planned leader closes in: its predicted clearance is checked (docstring, "Launch plan")
+                    x0, x1, ok = n0, n1, True
                 infeasible[b, j] = not ok
                 th = s_theta[b, j] if adapt and s_theta[b, j] < AUTH_DETECT else 1.0
                 # a follower of low authority brakes late whatever psi_1 says: then every acting period is checked
                 if rec.horizon > 0.0 and (closing or not ok or th < 1.0):
-                    x0, x1, rc, _ = backup_command(x0, x1, u_in[b, j, 2], u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th)
+                    nf = 0
+                    if q_plan >= 0 and q_plan < m and rid[q_plan] == 0:  # the planned leader over the horizon
+                        nf = _plan_ahead(plan, b, steps[b], y[b, o], y[b, o + 1], phi, dt, fut)
+                    rc_nom = u_in[b, j, 2]
+                    x0, x1, rc, _ = _backup(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th,
+                                            fut[:nf], q_plan if nf > 0 else -1, rec.dist if nf > 0 else rec.r_safe)
                     u_in[b, j, 2] = rc
+                    active[b, j] = violated or rc != rc_nom or x0 != n0 or x1 != n1
                 du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
                 u_in[b, j, 0] = x0 * rec.s_u
                 u_in[b, j, 1] = x1 * rec.s_v
@@ -844,24 +920,30 @@ def reset_filter_state(st: FilterState, idx) -> None:
 # the kernel's message arguments when there is no message row: typed like the real ones, never indexed (no
 # per-step allocation)
 _NO_MESSAGES = (np.zeros((1, 1, 6)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool))
+_NO_PLAN = (np.zeros((1, 1, 6)), np.zeros(1, np.int64), 0)
 
 
 def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
-                    infeasible, adapt=False, aux=None, messages=None) -> None:  # fmt: skip
+                    infeasible, adapt=False, aux=None, messages=None, plan=None) -> None:  # fmt: skip
     """:func:`_filter` on every env; large batches on every numba thread (same result). ``adapt``: estimate each
     follower's acceleration authority from its response to the last period's thrust, from ``aux`` (B, N + 1, >= 6),
     the world's record of that period (forces in columns 3-5). ``messages``: (msg, msg_sent_t, msg_age, have_msg) of
     :class:`auvform_env.sensing.Sensed` to add the leader dead-reckoned from its last message (module
-    docstring, "Leader by message"); None: no such row."""
+    docstring, "Leader by message"); None: no such row. ``plan``: (plan (B, P, 6), steps (B,) int, n) to take the
+    leader's row from its launch plan for the first n <= P periods, and the backup's prediction of it from the
+    plan's positions ahead (module docstring, "Launch plan")."""
     B, N = u_in.shape[0], u_in.shape[1]
     threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
     if aux is None:
         aux, adapt = np.zeros((B, N + 1, 6)), False
     use_msg = messages is not None
     msg, msg_sent, msg_age, have_msg = messages if use_msg else _NO_MESSAGES  # never read when not use_msg
+    use_plan = plan is not None
+    plan_rows, steps, plan_use = plan if use_plan else _NO_PLAN
     (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), bool(adapt),
                                                           aux, float(dt), rec, plant, active, corr, infeasible, msg,
-                                                          msg_sent, msg_age, have_msg, use_msg, threads)  # fmt: skip
+                                                          msg_sent, msg_age, have_msg, use_msg, plan_rows, steps,
+                                                          int(plan_use), use_plan, threads)  # fmt: skip
 
 
 __all__ = ["SAFETY_FILTERS", "ADAPT_AUTHORITY", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2",

@@ -1,0 +1,65 @@
+"""The leader's launch plan: what every follower can know of the leader's first seconds before it senses them.
+
+Under the scanner and acoustic sensing modes a follower first learns that the leader has started when a scan
+shows it moved (the second scan, 0.2 s in at 5 Hz) or when a message sent after the start arrives (about 3 s
+in). The leader's start transient is the fastest motion of an episode (without limits its autopilot takes it
+to 10.3 m/s within 0.08 s on F3-2, straight across follower 1's start; docs/results/safety.md), so the safety
+filter (:mod:`auvform_env.safety`, "Launch plan") is blind exactly when it most needs to see.
+
+A group of AUVs is launched on a mission that every vehicle carries: the leader's launch pose, its reference
+path (the followers' Formation 3 slots already read its heading theta_r) and its autopilot (Eqs. 3-10 with Eq.
+16, the paper's). From them a follower can compute where the leader will be, had nothing disturbed it:
+:func:`launch_plan` integrates the leader alone under its autopilot from its launch state, with the nominal
+plant (Eq. 2, Table I), no external disturbance, no current and no parameter change (what a follower cannot
+know in advance), in the same compiled world step as the env (:func:`auvform_env.world.advance`; the followers
+are carried along at rest and ignored: the leader does not depend on them). Where the scenario has none of
+those, the plan is the leader's true trajectory to rounding; where it has, it drifts from it (measured in
+``tests/test_launch_plan.py`` and docs/results/safety.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .pack import initial_state, pack
+from .world import MODE_VELOCITY, N_AUX, advance
+
+PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the earth frame
+
+
+def nominal_mission(s):
+    """The scenario as the followers know it before the launch: no disturbance, current or parameter change."""
+    return s.with_options(disturbances=(), param_changes=(), current=(0.0, 0.0))
+
+
+def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, leader_recovery: bool) -> np.ndarray:
+    """(len(scenarios), n_steps, 6) the planned leader at the start of each of the first n_steps control periods:
+    earth-frame position, velocity and the mean acceleration over the period that follows (module docstring).
+
+    ``scenarios`` must share follower count, limits, gains and vehicle (one batch); ``rmap``/``leader_recovery``
+    as the env's (:class:`~auvform_env.config.EnvConfig`)."""
+    nominal = [nominal_mission(s) for s in scenarios]
+    p = pack(nominal, rmap, None, leader_recovery, t_end=(n_steps + 2) * dt)
+    nb, n = len(nominal), nominal[0].n_followers
+    y = np.stack([initial_state(s) for s in nominal])
+    t = np.zeros(nb)
+    u_in = np.zeros((nb, n, 3))
+    aux = np.zeros((nb, n + 1, N_AUX))
+    ok = np.ones(nb, dtype=bool)
+    pose = np.empty((nb, n_steps + 1, 6))
+    for k in range(n_steps + 1):
+        pose[:, k] = y[:, :6]
+        if k < n_steps:
+            advance(y, t, u_in, p.world, p.gains, p.plant, p.limits, MODE_VELOCITY, dt / substeps, substeps, aux,
+                    ok, 1)  # fmt: skip
+            t += dt
+    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    vel = np.stack([c * pose[..., 3] - s * pose[..., 4], s * pose[..., 3] + c * pose[..., 4]], axis=-1)
+    out = np.empty((nb, n_steps, PLAN_WIDTH))
+    out[..., :2] = pose[:, :n_steps, :2]
+    out[..., 2:4] = vel[:, :n_steps]
+    out[..., 4:6] = (vel[:, 1:] - vel[:, :-1]) / dt
+    return out
+
+
+__all__ = ["PLAN_WIDTH", "launch_plan", "nominal_mission"]
