@@ -138,10 +138,11 @@ class FormationBatch:
         # under the scanner and acoustic modes the leader's row is its launch plan for the first seconds
         # (safety.py, "Launch plan"); ideal sensing perceives it exactly and has no plan
         self._plan_on = self._filter_on and self.sensing.active and config.cbf.launch_plan_s > 0
-        # the plan reaches the backup's longest horizon past its last period of use (twice launch_plan_s under
-        # acoustic sensing, waiting for a message from after the start)
+        # the plan reaches the backup's longest horizon past its last period of use (twice launch_plan_s with the
+        # leader by message, waiting for a message from after the start)
         self._plan_use = int(round(config.cbf.launch_plan_s / config.control_dt)) if self._plan_on else 0
-        n_plan = 2 * self._plan_use + int(np.ceil(BACKUP_MAX_S / config.control_dt)) if self._plan_on else 0
+        span = self._plan_use * (2 if self._leader_messages is not None else 1)
+        n_plan = span + int(np.ceil(BACKUP_MAX_S / config.control_dt)) if self._plan_on else 0
         self._plan = np.zeros((B if self._plan_on else 0, n_plan, PLAN_WIDTH))
         mode = config.cbf.adapt_authority
         self._adapt = mode == "always" or (mode == "scanner" and config.sensing.scanner_on)

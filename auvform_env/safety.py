@@ -120,6 +120,30 @@ row's h = |d|^2 - D_L^2 has h' = 2 d.w - 2 D_L D_L' and h'' = 2 |w|^2 + 2 d.(a_j
 it. A new message resets tau, and D_L falls. Under the scanner modes the leader is perceived like any other
 vehicle and the row is not added.
 
+**Launch plan** (``launch_plan_s``, 3 s; 0 turns it off). Under the scanner and acoustic modes nothing sensed
+says the leader has started until its second scan (0.2 s at 5 Hz; a track needs two for a velocity) or a message
+sent after the start arrives (about 3 s: sent at 2 s, delayed ~1 s), and its start transient is the fastest
+motion of an episode: without limits its autopilot takes it to 10.3 m/s within 0.08 s on F3-2, across follower
+1's start; under the scanner 3 of 10 perturbed starts collided (seed 4 at 0.18 s, before the second scan; seeds
+3 and 5 with a best constant command 0.03-0.05 m clear from the second scan on), under acoustic sensing 7-8 of
+10. But the leader's first seconds are known before the launch: every vehicle carries the mission (the leader's
+launch pose, its path, its autopilot, Eqs. 3-10 and 16), and :mod:`auvform_env.launch` integrates the leader
+alone from them, nominal plant, no disturbance or current (what cannot be known in advance). For the first
+``launch_plan_s`` (under "acoustic" alone, until a message sent after the start has arrived, within twice that)
+the leader's row is the plan's: its position, velocity and acceleration (clipped as an estimated one) at the
+period, with the ideal sensing's distance D and rates (the plan is not a noisy scan), in place of the scanned
+leader or the dead-reckoned message. Its backup prediction follows the plan's positions over the horizon
+instead of extrapolating the acceleration (which, in a start transient braking at ~25 m/s^2, predicts the
+leader reversing into the follower), and keeps a command only if it clears D, not just the safety radius. And
+while the planned leader closes faster than psi_1 >= 0 allows, the backup checks the command even where the QP's
+rows hold: there the second-order condition holds because 2 |w|^2 is large (the leader sweeping past at 10 m/s),
+and the nominal command drove follower 1 into it (F3-2@none seed 4, 0.18 s). The plan is the leader's true
+trajectory to rounding where the scenario has no current (the disturbance and parameter windows of Section 6
+and of the random family begin after it), and drifts 0.05 / 0.16 m within 3.6 s under the 0.3 m/s current of
+`current` (none / realistic limits; random-6 seed 0, at most 0.2 m/s: 0.035 m), inside the margin
+(``tests/test_launch_plan.py``). Ideal sensing has no plan: its results are unchanged, bit for
+bit.
+
 Each follower takes the whole of every constraint (it does not assume its neighbours filter too, so the leader
 and unfiltered vehicles are covered). The QP leaves the yaw-rate command alone (it does not appear at this
 order); only a backup sets it.

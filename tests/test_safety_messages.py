@@ -98,7 +98,7 @@ def test_under_acoustic_sensing_the_filter_keeps_a_follower_off_the_leader_it_kn
     """Without the message row the filter does not see the leader under "acoustic" and the follower rams it; with
     it (the default) the follower stops short of the dead-reckoned leader's growing distance."""
     d_free, _ = _ram_the_leader(filter=False)
-    d_never, act_never = _ram_the_leader(leader_messages="never")
+    d_never, act_never = _ram_the_leader(leader_messages="never", launch_plan_s=0.0)  # the launch plan sees it too
     d_msg, act_msg = _ram_the_leader()
     assert d_free.min() < 0.3 and d_never.min() < 0.3
     assert not act_never.any()
