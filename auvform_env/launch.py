@@ -11,8 +11,8 @@ path (the followers' Formation 3 slots already read its heading theta_r) and its
 16, the paper's). From them a follower can compute where the leader will be, had nothing disturbed it:
 :func:`launch_plan` integrates the leader alone under its autopilot from its launch state, with the nominal
 plant (Eq. 2, Table I), no external disturbance, no current and no parameter change (what a follower cannot
-know in advance), in the same compiled world step as the env (:func:`auvform_env.world.advance`; the followers
-are carried along at rest and ignored: the leader does not depend on them). Where the scenario has none of
+know in advance), in the same compiled world step as the env (:func:`auvform_env.world.advance`, given no
+follower: the leader does not depend on them). Where the scenario has none of
 those, the plan is the leader's true trajectory to rounding; where it has, it drifts from it (measured in
 ``tests/test_launch_plan.py`` and docs/results/safety.md).
 """
@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._jit import get_num_threads
+from .observe import PARALLEL_MIN_ENVS
 from .pack import initial_state, pack
-from .world import MODE_VELOCITY, N_AUX, advance
+from .world import MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the earth frame
 
@@ -40,18 +42,21 @@ def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, le
     as the env's (:class:`~auvform_env.config.EnvConfig`)."""
     nominal = [nominal_mission(s) for s in scenarios]
     p = pack(nominal, rmap, None, leader_recovery, t_end=(n_steps + 2) * dt)
-    nb, n = len(nominal), nominal[0].n_followers
-    y = np.stack([initial_state(s) for s in nominal])
+    nb = len(nominal)
+    # the leader alone: the world step integrates no follower when it is given none (u_in of width 0)
+    y = np.ascontiguousarray(np.stack([initial_state(s) for s in nominal])[:, :6])
     t = np.zeros(nb)
-    u_in = np.zeros((nb, n, 3))
-    aux = np.zeros((nb, n + 1, N_AUX))
+    u_in = np.zeros((nb, 0, 3))
+    aux = np.zeros((nb, 1, N_AUX))
     ok = np.ones(nb, dtype=bool)
     pose = np.empty((nb, n_steps + 1, 6))
+    threads = get_num_threads() if nb >= PARALLEL_MIN_ENVS else 1  # as the env's step (the same result)
+    step = advance_parallel if threads > 1 else advance
     for k in range(n_steps + 1):
-        pose[:, k] = y[:, :6]
+        pose[:, k] = y
         if k < n_steps:
-            advance(y, t, u_in, p.world, p.gains, p.plant, p.limits, MODE_VELOCITY, dt / substeps, substeps, aux,
-                    ok, 1)  # fmt: skip
+            step(y, t, u_in, p.world, p.gains, p.plant, p.limits, MODE_VELOCITY, dt / substeps, substeps, aux, ok,
+                 threads)  # fmt: skip
             t += dt
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     vel = np.stack([c * pose[..., 3] - s * pose[..., 4], s * pose[..., 3] + c * pose[..., 4]], axis=-1)
