@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import get_num_threads
+from ._jit import get_num_threads, kernel
 from .observe import PARALLEL_MIN_ENVS
 from .pack import initial_state, pack
 from .world import MODE_VELOCITY, N_AUX, advance, advance_parallel
@@ -32,6 +32,16 @@ PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the eart
 def nominal_mission(s):
     """The scenario as the followers know it before the launch: no disturbance, current or parameter change."""
     return s.with_options(disturbances=(), param_changes=(), current=(0.0, 0.0))
+
+
+@kernel
+def _fly(y, t, u_in, world, gains, plant, limits, dt, substeps, aux, ok, pose):
+    """pose[:, k] = the leaders y after k periods of :func:`~auvform_env.world.advance` (one thread)."""
+    for k in range(pose.shape[1]):
+        pose[:, k] = y
+        if k < pose.shape[1] - 1:
+            advance(y, t, u_in, world, gains, plant, limits, MODE_VELOCITY, dt / substeps, substeps, aux, ok, 1)
+            t += dt
 
 
 def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, leader_recovery: bool) -> np.ndarray:
@@ -51,13 +61,15 @@ def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, le
     ok = np.ones(nb, dtype=bool)
     pose = np.empty((nb, n_steps + 1, 6))
     threads = get_num_threads() if nb >= PARALLEL_MIN_ENVS else 1  # as the env's step (the same result)
-    step = advance_parallel if threads > 1 else advance
-    for k in range(n_steps + 1):
-        pose[:, k] = y
-        if k < n_steps:
-            step(y, t, u_in, p.world, p.gains, p.plant, p.limits, MODE_VELOCITY, dt / substeps, substeps, aux, ok,
-                 threads)  # fmt: skip
-            t += dt
+    if threads > 1:
+        for k in range(n_steps + 1):
+            pose[:, k] = y
+            if k < n_steps:
+                advance_parallel(y, t, u_in, p.world, p.gains, p.plant, p.limits, MODE_VELOCITY, dt / substeps,
+                                 substeps, aux, ok, threads)  # fmt: skip
+                t += dt
+    else:  # a few envs (an auto-reset): the whole loop compiled, no dispatch per period
+        _fly(y, t, u_in, p.world, p.gains, p.plant, p.limits, dt, substeps, aux, ok, pose)
     c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
     vel = np.stack([c * pose[..., 3] - s * pose[..., 4], s * pose[..., 3] + c * pose[..., 4]], axis=-1)
     out = np.empty((nb, n_steps, PLAN_WIDTH))
