@@ -12,9 +12,9 @@ path (the followers' Formation 3 slots already read its heading theta_r) and its
 :func:`launch_plan` integrates the leader alone under its autopilot from its launch state, with the nominal
 plant (Eq. 2, Table I), no external disturbance, no current and no parameter change (what a follower cannot
 know in advance), in the same compiled world step as the env (:func:`auvform_env.world.advance`, given no
-follower: the leader does not depend on them). Where the scenario has none of
-those, the plan is the leader's true trajectory to rounding; where it has, it drifts from it (measured in
-``tests/test_launch_plan.py`` and docs/results/safety.md).
+follower: the leader does not depend on them). Where the scenario has none of those, the plan is the leader's
+true trajectory to rounding; where it has, it drifts from it (measured in ``tests/test_launch_plan.py`` and
+docs/results/safety.md).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def nominal_mission(s):
 
 @kernel
 def _fly(y, t, u_in, world, gains, plant, limits, dt, substeps, aux, ok, pose):
-    """pose[:, k] = the leaders y after k periods of :func:`~auvform_env.world.advance` (one thread)."""
+    """pose[:, k] = the leaders' states after k periods of :func:`~auvform_env.world.advance` (one thread)."""
     for k in range(pose.shape[1]):
         pose[:, k] = y
         if k < pose.shape[1] - 1:
