@@ -246,8 +246,10 @@ class CBFParams:
         adds it, "never" leaves the leader out as before; its margin 0.5 a tau^2 up to msg_margin_max_m, a the
         larger of msg_accel and msg_accel_gain times the acceleration the last message revealed.
     launch_plan_s (s): how long the leader's row is its launch plan under the scanner and acoustic modes
-        (module docstring, "Launch plan"; :mod:`auvform_env.launch`): 3 s, until the first message sent after
-        the start has arrived (sent at 2 s, delayed ~1 s); 0 turns it off. Not used under ideal sensing.
+        (module docstring, "Launch plan"; :mod:`auvform_env.launch`): 3 s, about when the first message sent
+        after the start arrives (sent at 2 s, delayed ~1 s); with the leader by message, until such a message
+        has arrived, within 2 launch_plan_s. 0 turns it off. Not used under ideal sensing. Chosen for the
+        start transient (0.2-2.2 s on F3-2 and random-3/6), not tuned.
     """
 
     margin_m: float = 0.3
