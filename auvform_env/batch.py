@@ -18,7 +18,7 @@ from ._jit import get_num_threads, kernel
 from .actions import check_actions
 from .config import EnvConfig
 from .global_state import global_state
-from .launch import PLAN_WIDTH, launch_plan
+from .launch import PLAN_WIDTH, LeaderShadows, launch_plan
 from .observe import OBS_DIM, OBS_HIGH, OBS_LOW, PARALLEL_MIN_ENVS, observed_buffers
 from .outcome import RewardRec, outcome, outcome_buffers
 from .pack import WorldPacker, check_uniform, gains_rec, initial_state, limits_rec, plant_rec
@@ -135,6 +135,8 @@ class FormationBatch:
         out = self.sensing.out
         use = self._filter_on and msg_row
         self._leader_messages = (out.msg, out.msg_sent_t, out.msg_age, out.have_msg) if use else None
+        # and predicted from each message under its autopilot (launch.py, LeaderShadows), or by its constant twist
+        self._shadows = LeaderShadows(B, N) if use and config.cbf.msg_model == "autopilot" else None
         # under the scanner and acoustic modes the leader's row is its launch plan for the first seconds
         # (safety.py, "Launch plan"); ideal sensing perceives it exactly and has no plan
         self._plan_on = self._filter_on and self.sensing.active and config.cbf.launch_plan_s > 0
@@ -253,6 +255,8 @@ class FormationBatch:
         self.done[idx] = False
         if self._filter_on:
             reset_filter_state(self.filter_memory, idx)
+        if self._shadows is not None:
+            self._shadows.reset_envs(idx, [new[b] for b in idx], self.y, max(s.duration for s in new.values()) + margin)
         if self._plan_on:
             c = self.config
             self._plan[idx] = launch_plan([new[b] for b in idx], self._plan.shape[1], dt, c.substeps, c.rmap,
@@ -269,6 +273,8 @@ class FormationBatch:
             if self._filter_on:
                 self.safety = safety_rec(c.cbf, c.safety_radius, self.gains, self._scale, self.limits)
         self._observe(idx, True)
+        if self._shadows is not None:
+            self._shadows.record(self.sensing.state.n_sends, self.y, self.t)
 
     # ------------------------------------------------------------------ stepping
     def step(self, actions):
@@ -290,10 +296,11 @@ class FormationBatch:
             raise ValueError("actions must be finite (got NaN or inf)")
         if self._filter_on:
             plan = (self._plan, self.steps, self._plan_use) if self._plan_on else None
+            shadow = (self._shadows.y, self._shadows.sent) if self._shadows is not None else None
             filter_commands(u_in, self.y, self.t, self.perceived.obs, self.perceived.nb_id, self.filter_memory,
                             self._estimate_acc, self.config.control_dt, self.safety, self.plant, self.filter_active,
                             self.filter_correction, self.filter_infeasible, self._adapt, self.aux,
-                            self._leader_messages, plan)  # fmt: skip
+                            self._leader_messages, plan, shadow)  # fmt: skip
         # Environments are independent: large batches use every numba thread (identical results).
         threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
         # a new aux every period: info hands out views of it (forces, U1), which a strided copy took 3 % of a step
@@ -305,6 +312,9 @@ class FormationBatch:
         self.t += self.config.control_dt
         self.steps += 1
         self._observe(self._all, False)
+        if self._shadows is not None:  # flown to the new time, then the broadcasts of this step start theirs
+            self._shadows.step(self.gains, self.plant, self.limits, self.config.control_dt, self.config.substeps)
+            self._shadows.record(self.sensing.state.n_sends, self.y, self.t)
         out = outcome_buffers(B, N)
         outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,
                 self.max_steps, self.reward_rec, out, self.done)  # fmt: skip

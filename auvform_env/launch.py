@@ -15,6 +15,16 @@ know in advance), in the same compiled world step as the env (:func:`auvform_env
 follower: the leader does not depend on them). Where the scenario has none of those, the plan is the leader's
 true trajectory to rounding; where it has, it drifts from it (measured in ``tests/test_launch_plan.py`` and
 docs/results/safety.md).
+
+The same holds after the launch. Under acoustic sensing every message carries the leader's whole state (pose and
+body twist) at its send time, and the leader's autopilot reads only that state and the path. So from each
+message a follower can fly the leader on, under the nominal mission, to the present: :class:`LeaderShadows`
+keeps one such *shadow* of the leader per message of the last ``MSG_SHADOWS`` broadcasts, stepped with the env's
+world step. Without disturbance, current or parameter change a shadow is the leader to rounding at every age;
+with them its error is the leader's own tracking error about the path, bounded by its autopilot, where the
+constant-twist dead reckoning of the message drifts without bound as the leader turns (the arc's miss grows as
+tau^2; 3-4 m at 4.4 s on F2-3, docs/results/safety.md). The safety filter's leader by message reads it
+(:mod:`auvform_env.safety`, ``msg_model``).
 """
 
 from __future__ import annotations
@@ -23,10 +33,11 @@ import numpy as np
 
 from ._jit import get_num_threads, kernel
 from .observe import PARALLEL_MIN_ENVS
-from .pack import initial_state, pack
+from .pack import WorldPacker, initial_state, pack
 from .world import MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the earth frame
+MSG_SHADOWS = 4  # shadows per env: a held message up to 3 broadcasts old (3 losses in a row: 1e-3 at 10 % loss)
 
 
 def nominal_mission(s):
@@ -79,4 +90,59 @@ def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, le
     return out
 
 
-__all__ = ["PLAN_WIDTH", "launch_plan", "nominal_mission"]
+class LeaderShadows:
+    """The leader flown on from each of its last R broadcasts under its autopilot, on the nominal mission
+    (module docstring), for B envs: ``y`` (B, R, 6) the shadows' states (x, y, phi, u, v, r) now, ``sent`` (B, R)
+    the send time of each shadow's message (-inf: none). Message k of an env (counted from its reset) is shadow
+    k mod R. :meth:`step` advances every shadow by one control period with the env's world step;
+    :meth:`record` starts a shadow at each new broadcast, from the state the message carries."""
+
+    def __init__(self, num_envs: int, n_followers: int, shadows: int = MSG_SHADOWS):
+        B, R = num_envs, shadows
+        self.R = R
+        self.packer = WorldPacker(B * R, n_followers)  # one world row per shadow: its env's nominal mission
+        self._y = np.zeros((B * R, 6))
+        self.y = self._y.reshape(B, R, 6)  # a view: the kernels read the shadows by env
+        self._t = np.zeros(B * R)
+        self.sent = np.full((B, R), -np.inf)
+        self.count = np.zeros(B, dtype=np.int64)  # broadcasts recorded since the env's reset
+        self._u = np.zeros((B * R, 0, 3))  # no follower: the world step flies the leader alone
+        self._aux = np.zeros((B * R, 1, N_AUX))
+        self._ok = np.ones(B * R, dtype=bool)
+
+    def reset_envs(self, idx, scenarios, y, t_end: float) -> None:
+        """New episodes in the envs idx (scenarios[i] that of idx[i], y (B, 6 + 6N) their start states): every
+        shadow at the leader's start (a valid state to fly until its first message), none holding a message."""
+        R = self.R
+        for b, s in zip(idx, scenarios):
+            nominal = nominal_mission(s)
+            for r in range(R):
+                self.packer.pack_env(b * R + r, nominal, t_end)
+        self.y[idx] = y[idx, None, :6]
+        self._t.reshape(-1, R)[idx] = 0.0
+        self.sent[idx] = -np.inf
+        self.count[idx] = 0
+
+    def step(self, gains, plant, limits, dt: float, substeps: int) -> None:
+        """Every shadow one control period on (as the env's world step; the same result on any thread count)."""
+        nb = self._y.shape[0]
+        threads = get_num_threads() if nb >= PARALLEL_MIN_ENVS else 1
+        (advance_parallel if threads > 1 else advance)(self._y, self._t, self._u, self.packer.world, gains, plant,
+                                                       limits, MODE_VELOCITY, dt / substeps, substeps, self._aux,
+                                                       self._ok, threads)  # fmt: skip
+        self._t += dt
+
+    def record(self, n_sends, y, t) -> None:
+        """Start the shadow of every broadcast made since the last call: an env whose sensor count n_sends (B,)
+        is ahead of its recorded count broadcast the leader's y[b, :6] at t[b] (one per control period)."""
+        new = np.flatnonzero(n_sends > self.count)
+        if not len(new):
+            return
+        r = (n_sends[new] - 1) % self.R
+        self.y[new, r] = y[new, :6]
+        self._t.reshape(-1, self.R)[new, r] = t[new]
+        self.sent[new, r] = t[new]
+        self.count[new] = n_sends[new]
+
+
+__all__ = ["PLAN_WIDTH", "MSG_SHADOWS", "LeaderShadows", "launch_plan", "nominal_mission"]

@@ -189,6 +189,7 @@ from .perceive import NB0, NBW
 SAFETY_FILTERS = ("none", "cbf")
 ADAPT_AUTHORITY = ("never", "scanner", "always")
 LEADER_MESSAGES = ("never", "acoustic")
+MSG_MODELS = ("autopilot", "twist")
 AUTH_EXCITE = 0.5  # m/s^2: the least predicted acceleration that updates the authority estimate
 AUTH_GAIN = 0.2  # the estimate's update per period (time constant ~0.1 s at 50 Hz)
 AUTH_MIN = 0.02
@@ -245,6 +246,10 @@ class CBFParams:
         last message under ``sensing="acoustic"`` (module docstring, "Leader by message"): "acoustic" (default)
         adds it, "never" leaves the leader out as before; its margin 0.5 a tau^2 up to msg_margin_max_m, a the
         larger of msg_accel and msg_accel_gain times the acceleration the last message revealed.
+    msg_model: how the leader is predicted from its message to the present (module docstring, "Leader by
+        message"): "autopilot" (default, session 14) flies it on under its autopilot on the nominal mission
+        (:class:`auvform_env.launch.LeaderShadows`); "twist" dead-reckons the message's constant twist
+        (sessions 11-13).
     launch_plan_s (s): how long the leader's row is its launch plan under the scanner and acoustic modes
         (module docstring, "Launch plan"; :mod:`auvform_env.launch`): 3 s, about when the first message sent
         after the start arrives (sent at 2 s, delayed ~1 s); with the leader by message, until such a message
@@ -268,6 +273,7 @@ class CBFParams:
     msg_accel: float = 0.0
     msg_accel_gain: float = 1.5
     msg_margin_max_m: float = 2.5
+    msg_model: str = "autopilot"
     launch_plan_s: float = 3.0
 
     def __post_init__(self):
@@ -289,6 +295,8 @@ class CBFParams:
         if self.leader_messages not in LEADER_MESSAGES:
             raise ValueError(f"cbf leader_messages must be one of {list(LEADER_MESSAGES)}, "
                              f"got {self.leader_messages!r}")
+        if self.msg_model not in MSG_MODELS:
+            raise ValueError(f"cbf msg_model must be one of {list(MSG_MODELS)}, got {self.msg_model!r}")
         if self.adapt_authority not in ADAPT_AUTHORITY:
             raise ValueError(f"cbf adapt_authority must be one of {list(ADAPT_AUTHORITY)}, "
                              f"got {self.adapt_authority!r}")
@@ -304,7 +312,7 @@ class CBFParams:
         allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
                    "backup_horizon_s", "adapt_authority", "margin_scanner_m", "detour_after_s",
                    "detour_speed", "detour_max_s", "leader_messages", "msg_accel", "msg_accel_gain",
-                   "msg_margin_max_m", "launch_plan_s"]
+                   "msg_margin_max_m", "msg_model", "launch_plan_s"]
         for k in value:
             if k not in allowed:
                 raise ValueError(f"unknown cbf option {k!r}; allowed: {allowed}")
@@ -725,18 +733,51 @@ def _reveal(m, ts, s_msg, s_msg_t, s_msg_a, b, j):
         xl, yl, _ = _reckon(s_msg[b, j], T)
         ex, ey = m[0] - xl, m[1] - yl
         s_msg_a[b, j] = 2.0 * math.sqrt(ex * ex + ey * ey) / (T * T)
+    _remember(m, ts, s_msg, s_msg_t, b, j)
+
+
+@inlined
+def _remember(m, ts, s_msg, s_msg_t, b, j):
+    """Follower j of env b has used message m, sent at ts."""
     for i in range(6):
         s_msg[b, j, i] = m[i]
     s_msg_t[b, j] = ts
 
 
 @inlined
-def _message_row(m, tau, revealed, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, k0r):
-    """The row of the leader dead-reckoned from its last message m of age tau (module docstring, "Leader by
-    message"): its distance D + min(0.5 a tau^2, msg_margin_max_m), a = max(msg_accel, msg_accel_gain x the
-    ``revealed`` acceleration), with that distance's derivatives. Returns the leader (d, w, a in the follower's
-    frame) and :func:`_barrier_row`'s (a_0, a_1, rhs, psi_1)."""
-    dx, dy, wu, wv, ax, ay = _message_leader(m, tau, x, y_, phi, u, v)
+def _shadow_slot(sh_sent, b, ts):
+    """The shadow of env b flown from the message sent at ts (:class:`~auvform_env.launch.LeaderShadows`), or
+    -1 when it is no longer kept (more broadcasts since than shadows)."""
+    for i in range(sh_sent.shape[1]):
+        if sh_sent[b, i] == ts:
+            return i
+    return -1
+
+
+@inlined
+def _reveal_shadow(sh_y, sh_sent, ts, s_msg_t, s_msg_a, b, j):
+    """A new message sent at ts, predicted by the autopilot (module docstring, "Leader by message"): the
+    acceleration a = 2 e / T^2 that explains the distance e between its shadow and the last message's, both flown
+    to the present, over the T between their send times. Returns False (nothing set) when either shadow is gone;
+    the caller then compares the dead reckoning (:func:`_reveal`)."""
+    T = ts - s_msg_t[b, j]
+    i, k = _shadow_slot(sh_sent, b, ts), _shadow_slot(sh_sent, b, s_msg_t[b, j])
+    if not (math.isfinite(T) and T > 0.0 and i >= 0 and k >= 0):
+        return False
+    ex, ey = sh_y[b, i, 0] - sh_y[b, k, 0], sh_y[b, i, 1] - sh_y[b, k, 1]
+    s_msg_a[b, j] = 2.0 * math.sqrt(ex * ex + ey * ey) / (T * T)
+    return True
+
+
+@inlined
+def _message_row(m, tau_r, tau, revealed, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, k0r):
+    """The row of the leader predicted from its last message of age tau (module docstring, "Leader by
+    message"): m = (x, y, phi, u, v, r) dead-reckoned for tau_r under its constant twist (tau_r = tau: the
+    message itself; 0: its autopilot shadow, already flown to the present). Its distance is D + min(0.5 a tau^2,
+    msg_margin_max_m), a = max(msg_accel, msg_accel_gain x the ``revealed`` acceleration), with that distance's
+    derivatives. Returns the leader (d, w, a in the follower's frame) and :func:`_barrier_row`'s (a_0, a_1, rhs,
+    psi_1)."""
+    dx, dy, wu, wv, ax, ay = _message_leader(m, tau_r, x, y_, phi, u, v)
     acc = max(rec.msg_acc, rec.msg_gain * revealed)
     dm, dmd, dmdd = 0.5 * acc * tau * tau, acc * tau, acc
     if dm >= rec.msg_dmax:
@@ -795,11 +836,14 @@ def _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid,
 
 
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
-            msg_sent, msg_age, have_msg, use_msg, plan, steps, plan_use, use_plan, n_chunks):  # fmt: skip
+            msg_sent, msg_age, have_msg, use_msg, sh_y, sh_sent, use_sh, plan, steps, plan_use, use_plan,
+            n_chunks):  # fmt: skip
     """Filter the held velocity commands u_in (B, N, 3) in place (module docstring); nb_obs: (B, N, D) layout-2
     buffers whose neighbour block the followers perceive, nb_id (B, N, K) the vehicle in each slot; st: the
     :class:`FilterState`; active/corr/infeasible: (B, N) outputs. ``use_msg``: add the leader dead-reckoned from
-    the last message msg (B, N, 6), sent at msg_sent, aged msg_age, where have_msg; ``use_plan``: the leader's row
+    the last message msg (B, N, 6), sent at msg_sent, aged msg_age, where have_msg, and with ``use_sh`` predict it
+    by its shadow (sh_y (B, R, 6) flown from the messages sent at sh_sent (B, R)) where kept; ``use_plan``: the
+    leader's row
     is plan[b, steps[b]] (B, P, 6) while steps[b] < plan_use <= P (module docstring, "Launch plan")."""
     B, n = u_in.shape[0], u_in.shape[1]
     K = (nb_obs.shape[2] - NB0) // NBW
@@ -831,8 +875,11 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 # closing: some vehicle closes faster than the velocity-level condition allows
                 m, violated, closing, q_plan, plan_closing = 0, False, False, -1, False
                 if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:
-                    # a new message: how far the last one's reckoning missed (also under the plan, for after it)
-                    _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+                    # a new message: how far the last one's prediction missed (also under the plan, for after it)
+                    if not (use_sh and _reveal_shadow(sh_y, sh_sent, msg_sent[b, j], s_msg_t, s_msg_a, b, j)):
+                        _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+                    else:
+                        _remember(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, b, j)
                 planned = False
                 if use_plan:  # under acoustic sensing, until a message from after the start (docstring)
                     planned = steps[b] < plan_use or (use_msg and not s_msg_t[b, j] > 0.0 and steps[b] < 2 * plan_use)
@@ -862,9 +909,11 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
                     closing, violated, plan_closing = closing or cl, violated or vi, cl
                 elif use_msg and have_msg[b, j]:
+                    i = _shadow_slot(sh_sent, b, msg_sent[b, j]) if use_sh else -1
+                    m_b, tau_r = (sh_y[b, i], 0.0) if i >= 0 else (msg[b, j], msg_age[b, j])
                     dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _message_row(
-                        msg[b, j], msg_age[b, j], s_msg_a[b, j], y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1, k0,
-                        k1r, k0r)  # fmt: skip
+                        m_b, tau_r, msg_age[b, j], s_msg_a[b, j], y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1,
+                        k0, k1r, k0r)  # fmt: skip
                     m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
                     closing, violated = closing or cl, violated or vi
                 s_phi[b, j] = phi
@@ -947,17 +996,20 @@ def reset_filter_state(st: FilterState, idx) -> None:
 # per-step allocation)
 _NO_MESSAGES = (np.zeros((1, 1, 6)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1), bool))
 _NO_PLAN = (np.zeros((1, 1, 6)), np.zeros(1, np.int64), 0)
+_NO_SHADOWS = (np.zeros((1, 1, 6)), np.full((1, 1), -np.inf))
 
 
 def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec, plant, active, corr,
-                    infeasible, adapt=False, aux=None, messages=None, plan=None) -> None:  # fmt: skip
+                    infeasible, adapt=False, aux=None, messages=None, plan=None, shadows=None) -> None:  # fmt: skip
     """:func:`_filter` on every env; large batches on every numba thread (same result). ``adapt``: estimate each
     follower's acceleration authority from its response to the last period's thrust, from ``aux`` (B, N + 1, >= 6),
     the world's record of that period (forces in columns 3-5). ``messages``: (msg, msg_sent_t, msg_age, have_msg) of
     :class:`auvform_env.sensing.Sensed` to add the leader dead-reckoned from its last message (module
     docstring, "Leader by message"); None: no such row. ``plan``: (plan (B, P, 6), steps (B,) int, n) to take the
     leader's row from its launch plan for the first n <= P periods, and the backup's prediction of it from the
-    plan's positions ahead (module docstring, "Launch plan")."""
+    plan's positions ahead (module docstring, "Launch plan"). ``shadows``: (y (B, R, 6), sent (B, R)) of
+    :class:`auvform_env.launch.LeaderShadows`, to predict the leader by message under its autopilot (with
+    ``messages``; None: under its message's constant twist)."""
     B, N = u_in.shape[0], u_in.shape[1]
     threads = get_num_threads() if B >= PARALLEL_MIN_ENVS else 1
     if aux is None:
@@ -966,10 +1018,13 @@ def filter_commands(u_in, y, t, nb_obs, nb_id, st, estimate, dt, rec: SafetyRec,
     msg, msg_sent, msg_age, have_msg = messages if use_msg else _NO_MESSAGES  # never read when not use_msg
     use_plan = plan is not None
     plan_rows, steps, plan_use = plan if use_plan else _NO_PLAN
+    use_sh = use_msg and shadows is not None
+    sh_y, sh_sent = shadows if use_sh else _NO_SHADOWS
     (_filter_parallel if threads > 1 else _filter_serial)(u_in, y, t, nb_obs, nb_id, st, bool(estimate), bool(adapt),
                                                           aux, float(dt), rec, plant, active, corr, infeasible, msg,
-                                                          msg_sent, msg_age, have_msg, use_msg, plan_rows, steps,
-                                                          int(plan_use), use_plan, threads)  # fmt: skip
+                                                          msg_sent, msg_age, have_msg, use_msg, sh_y, sh_sent, use_sh,
+                                                          plan_rows, steps, int(plan_use), use_plan,
+                                                          threads)  # fmt: skip
 
 
 __all__ = ["SAFETY_FILTERS", "ADAPT_AUTHORITY", "CBFParams", "SafetyRec", "safety_rec", "qp2", "solve_qp2",
