@@ -107,18 +107,34 @@ it, bit for bit.
 **Leader by message** (``leader_messages``: "acoustic", the default, or "never"). Under ``sensing="acoustic"``
 alone the leader is not perceived: it is known only by its last modem message (pose and body twist at the send
 time, aged tau = msg_age, 1-3 s and more after a loss; :mod:`auvform_env.sensing`). The filter then adds it as
-one more row, dead-reckoned under its message's constant twist (the arc of :func:`~auvform_env.dynamics.
-twist_arc`, as the law's estimator does; acceleration the twist's centripetal one), with a distance that grows
-with the age, since the leader may have turned since: D_L = D + min(0.5 a tau^2, msg_margin_max_m), the
-distance by which a vehicle accelerating at a leaves its dead-reckoned arc in tau. The acceleration a is what
-the messages themselves reveal: at each new message, the previous one's reckoning to the new send time misses
-the new position by e over the T between them, i.e. an unmodelled 2 e / T^2; a = max(msg_accel, msg_accel_gain
-x that). On a path of constant twist (the circle) the reckoning is exact and the row keeps D; where the leader
-turns (the sine path: e ~ 2 m at tau = 2.8 s) the follower keeps away as far as the information demands. The
-row's h = |d|^2 - D_L^2 has h' = 2 d.w - 2 D_L D_L' and h'' = 2 |w|^2 + 2 d.(a_j - a_i) - 2 (D_L'^2 + D_L D_L'')
-(D_L' = a tau, D_L'' = a below the cap, 0 at it): the follower moves off before the growing distance reaches
-it. A new message resets tau, and D_L falls. Under the scanner modes the leader is perceived like any other
-vehicle and the row is not added.
+one more row, predicted from the message to the present (``msg_model``):
+
+- ``"autopilot"`` (the default since session 14): the message holds the leader's whole state, and the leader's
+  autopilot reads only that state and its path, which every vehicle carries with the mission (as for the launch
+  plan, below). So the leader is flown on from the message under its autopilot on the nominal mission, with the
+  env's world step (:class:`auvform_env.launch.LeaderShadows`, one shadow per broadcast of the last four). With
+  no disturbance, current or parameter change the row is the leader to rounding at any age; with them it is off
+  by the leader's own tracking error about its path, which its autopilot bounds (0.16 m under `current`'s 0.3
+  m/s), and by a disturbance window's push (up to 3.6 m on `disturbance@realistic`, revealed by the next
+  message). A message older than the last four broadcasts (three or more lost in a row) has no shadow: its
+  row falls back to the twist.
+- ``"twist"`` (sessions 11-13): dead-reckoned under the message's constant twist (the arc of
+  :func:`~auvform_env.dynamics.twist_arc`, as the law's estimator does). Its miss grows with the age as the
+  leader turns: 3-4 m at 4.4 s on F2-3, where the filtered law was hit after the corner.
+
+The acceleration is the predicted twist's centripetal one. The row's distance grows with the age, since the
+leader may have done what the prediction does not know: D_L = D + min(0.5 a tau^2, msg_margin_max_m), the
+distance by which a vehicle accelerating at a leaves its predicted track in tau. The acceleration a is what
+the messages themselves reveal: at each new message the previous one's prediction misses the new one by e over
+the T between their send times, an unmodelled 2 e / T^2; a = max(msg_accel, msg_accel_gain x that). Under
+"autopilot" e is the distance between the two messages' shadows, both flown to the present (what the follower
+holds); under "twist", between the new position and the old message's reckoning to the new send time. Where the
+prediction is exact (every path under "autopilot" without disturbance; the circle under "twist") the row keeps
+D; where it is not (a disturbance window; the sine path under "twist": e ~ 2 m at tau = 2.8 s) the follower
+keeps away as far as the information demands. The row's h = |d|^2 - D_L^2 has h' = 2 d.w - 2 D_L D_L' and
+h'' = 2 |w|^2 + 2 d.(a_j - a_i) - 2 (D_L'^2 + D_L D_L'') (D_L' = a tau, D_L'' = a below the cap, 0 at it): the
+follower moves off before the growing distance reaches it. A new message resets tau, and D_L falls. Under the
+scanner modes the leader is perceived like any other vehicle and the row is not added.
 
 **Launch plan** (``launch_plan_s``, 3 s; 0 turns it off). Under the scanner and acoustic modes nothing sensed
 says the leader has started until its second scan (0.2 s at 5 Hz; a track needs two for a velocity) or a message

@@ -153,11 +153,15 @@ def test_a_new_message_reveals_the_acceleration_its_predecessor_missed():
 def test_message_options_defaults_are_documented_values():
     p = CBFParams()
     assert (p.leader_messages, p.msg_accel, p.msg_accel_gain, p.msg_margin_max_m) == ("acoustic", 0.0, 1.5, 2.5)
+    assert p.msg_model == "autopilot"
 
 
-def test_under_acoustic_sensing_the_filter_is_deterministic_and_thread_independent():
+@pytest.mark.parametrize("model", ["autopilot", "twist"])
+def test_under_acoustic_sensing_the_filter_is_deterministic_and_thread_independent(model):
     """The message row's memory (the last message and the acceleration it revealed) is written inside the parallel
-    kernel: B = 64 envs on every numba thread equal the same envs on one, and a rerun with the seed is the same."""
+    kernel, and the autopilot's shadows (256 of them) are flown on every thread: B = 64 envs on every numba thread
+    equal the same envs on one, and a rerun with the seed is the same. On F1 nothing disturbs the leader: its
+    constant-twist reckoning misses (it turns onto its path), its autopilot prediction does not."""
     import numba
 
     from auvform_env.batch import FormationBatch
@@ -167,8 +171,8 @@ def test_under_acoustic_sensing_the_filter_is_deterministic_and_thread_independe
     for threads in threads_list:
         numba.set_num_threads(threads)
         try:
-            b = FormationBatch(EnvConfig(scenario="F1", limits="realistic", safety_filter="cbf", sensing="acoustic"),
-                               64)  # fmt: skip
+            b = FormationBatch(EnvConfig(scenario="F1", limits="realistic", safety_filter="cbf", sensing="acoustic",
+                                         cbf={"msg_model": model}), 64)  # fmt: skip
             b.reset(seed=3)
             rng = np.random.default_rng(1)
             n_active = 0
@@ -180,7 +184,11 @@ def test_under_acoustic_sensing_the_filter_is_deterministic_and_thread_independe
             numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
     for o in out[1:]:
         assert np.array_equal(out[0][0], o[0]) and np.array_equal(out[0][1], o[1]) and out[0][2] == o[2]
-    assert out[0][2] > 0 and (out[0][1] > 0).any()  # the filter acted, and messages revealed accelerations
+    assert out[0][2] > 0  # the filter acted
+    if model == "twist":
+        assert (out[0][1] > 0.1).any()  # messages revealed accelerations
+    else:
+        assert out[0][1].max() < 1e-9, out[0][1].max()
 
 
 @pytest.mark.parametrize("mode", ["acoustic", "scanner+acoustic"])
