@@ -313,7 +313,11 @@ class FormationBatch:
         self.steps += 1
         self._observe(self._all, False)
         if self._shadows is not None:  # flown to the new time, then the broadcasts of this step start theirs
-            self._shadows.step(self.gains, self.plant, self.limits, self.config.control_dt, self.config.substeps)
+            out, mem = self.sensing.out, self.filter_memory
+            # the oldest message a follower holds or last used (its next new one is compared with it)
+            floor = np.minimum(np.where(out.have_msg, out.msg_sent_t, -np.inf), mem.msg_t).min(axis=1)
+            self._shadows.step(self.gains, self.plant, self.limits, self.config.control_dt, self.config.substeps,
+                               floor)  # fmt: skip
             self._shadows.record(self.sensing.state.n_sends, self.y, self.t)
         out = outcome_buffers(B, N)
         outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,

@@ -38,6 +38,7 @@ from .world import MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the earth frame
 MSG_SHADOWS = 4  # shadows per env: a held message up to 3 broadcasts old (3 losses in a row: 1e-3 at 10 % loss)
+COMPACT_MIN_ROWS = 1024  # from this many shadows on, only those still readable are flown (LeaderShadows.step)
 
 
 def nominal_mission(s):
@@ -123,14 +124,33 @@ class LeaderShadows:
         self.sent[idx] = -np.inf
         self.count[idx] = 0
 
-    def step(self, gains, plant, limits, dt: float, substeps: int) -> None:
-        """Every shadow one control period on (as the env's world step; the same result on any thread count)."""
-        nb = self._y.shape[0]
-        threads = get_num_threads() if nb >= PARALLEL_MIN_ENVS else 1
-        (advance_parallel if threads > 1 else advance)(self._y, self._t, self._u, self.packer.world, gains, plant,
-                                                       limits, MODE_VELOCITY, dt / substeps, substeps, self._aux,
-                                                       self._ok, threads)  # fmt: skip
+    def step(self, gains, plant, limits, dt: float, substeps: int, floor=None) -> None:
+        """Every shadow one control period on (as the env's world step; the same result on any thread count).
+
+        ``floor`` (B,): the oldest send time env b can still read (its followers only move on to newer
+        messages); a shadow of an older message is not flown any more, nor one holding none. Each shadow that
+        is flown is flown exactly as with no floor (rows are independent), so nothing that is read changes."""
+        # below COMPACT_MIN_ROWS shadows gathering the live ones costs more than flying them all (measured)
+        compact = floor is not None and self._y.shape[0] >= COMPACT_MIN_ROWS
+        live = (self.sent >= floor[:, None]).ravel() if compact else None
+        if live is None or live.all():
+            self._fly(self._y, self._t, self.packer.world, gains, plant, limits, dt, substeps)
+        elif live.any():
+            idx = np.flatnonzero(live)
+            w = self.packer.world
+            sub = w._replace(path_kind=w.path_kind[idx], path_params=w.path_params[idx], path_row=w.path_row[idx],
+                             slots=w.slots[idx], pwin=w.pwin[idx], dwin=w.dwin[idx], cur=w.cur[idx])  # fmt: skip
+            y = self._y[idx]
+            self._fly(y, self._t[idx], sub, gains, plant, limits, dt, substeps)
+            self._y[idx] = y
         self._t += dt
+
+    def _fly(self, y, t, world, gains, plant, limits, dt, substeps):
+        nb = y.shape[0]
+        threads = get_num_threads() if nb >= PARALLEL_MIN_ENVS else 1
+        (advance_parallel if threads > 1 else advance)(y, t, self._u[:nb], world, gains, plant, limits, MODE_VELOCITY,
+                                                       dt / substeps, substeps, self._aux[:nb], self._ok[:nb],
+                                                       threads)  # fmt: skip
 
     def record(self, n_sends, y, t) -> None:
         """Start the shadow of every broadcast made since the last call: an env whose sensor count n_sends (B,)

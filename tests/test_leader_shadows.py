@@ -124,3 +124,27 @@ def test_a_new_message_reveals_the_distance_between_the_two_shadows():
     assert s_msg_a[0, 0] == pytest.approx(0.5, rel=1e-12)
     s_msg_t[0, 0], s_msg_a[0, 0] = 2.0, 0.0  # the shadow of the message sent at 2 s is gone
     assert not _reveal_shadow(sh_y, sh_sent, 6.0, s_msg_t, s_msg_a, 0, 0) and s_msg_a[0, 0] == 0.0
+
+
+def test_flying_only_the_readable_shadows_changes_nothing(monkeypatch):
+    """From COMPACT_MIN_ROWS shadows on only those of messages a follower still holds or last used are flown: the
+    run (every state, and every shadow still readable) is the one that flies them all, bit for bit."""
+    import auvform_env.launch as launch
+
+    def run(min_rows):
+        monkeypatch.setattr(launch, "COMPACT_MIN_ROWS", min_rows)
+        b = FormationBatch(EnvConfig(scenario="F2-3", limits="realistic", safety_filter="cbf", sensing="acoustic",
+                                     on_collision="continue", lost_bound=1e3), 256)  # fmt: skip
+        b.reset(seed=5)
+        rng = np.random.default_rng(2)
+        for _ in range(300):  # 6 s: three broadcasts after the one at reset, some lost
+            b.step(rng.uniform(-1, 1, (256, b.n, 3)))
+        out, mem = b.sensing.out, b.filter_memory
+        floor = np.minimum(np.where(out.have_msg, out.msg_sent_t, -np.inf), mem.msg_t).min(axis=1)
+        return b.y.copy(), b._shadows.y.copy(), b._shadows.sent >= floor[:, None]
+
+    y_all, sh_all, readable = run(1 << 30)
+    y_some, sh_some, _ = run(1024)
+    assert np.array_equal(y_all, y_some)
+    assert np.array_equal(sh_all[readable], sh_some[readable])
+    assert 0 < readable.sum() < readable.size  # some shadows were left behind, so the rule was exercised
