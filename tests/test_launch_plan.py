@@ -75,37 +75,14 @@ def test_under_ideal_sensing_there_is_no_plan_and_the_option_changes_nothing():
     assert np.array_equal(ys[0], ys[1])
 
 
-def _f3_2_start(sensing, plan_s):
-    """F3-2 without limits, evaluation seed 4 (start perturbed by 0.5 m), the three-input law under the filter for
-    1 s: (collided, closest follower-leader distance)."""
-    from agents.evaluate import episode_scenario, make_controller, resolve_spec
-    from auvform_env.parallel_env import parallel_env
-
-    scen = episode_scenario(resolve_spec("F3-2@none"), 4, "none", 0.5)
-    ctrl = make_controller("lyapunov-3in+cbf", EnvConfig(limits="none", sensing=sensing))
-    env = parallel_env(scen, limits="none", safety_filter="cbf", sensing=sensing, n_neighbours=3,
-                       cbf={"launch_plan_s": plan_s}, duration=1.0)  # fmt: skip
-    obs, _ = env.reset(seed=4)
-    ctrl.reset(4)
-    agents = list(env.possible_agents)
-    hit, closest = False, np.inf
-    while env.agents:
-        act = np.asarray(ctrl.act(np.stack([obs[a] for a in agents])), dtype=np.float32)
-        obs, _, _, _, info = env.step({a: act[i] for i, a in enumerate(agents)})
-        y = env.batch.y[0]
-        closest = min(closest, np.hypot(*(y[6:8] - y[:2])), np.hypot(*(y[12:14] - y[:2])))
-        hit = hit or any(info[a]["collision"] for a in agents)
-    return hit, closest
-
-
 @pytest.mark.parametrize("sensing", ["scanner", "acoustic"])
-def test_the_launch_plan_keeps_follower_1_off_the_leaders_start_transient(sensing):
+def test_the_launch_plan_keeps_follower_1_off_the_leaders_start_transient(sensing, filtered_law):
     """F3-2@none seed 4: the leader reaches 10 m/s within 0.08 s across follower 1's start. Under the scanner its
     second scan comes at 0.2 s, under acoustic sensing its first message at about 1 s: without the plan the
     follower is hit at 0.18 s; with it the filter sees the leader from the start and it passes 0.51 m away."""
-    hit, _ = _f3_2_start(sensing, 0.0)
+    hit, _, _ = filtered_law("F3-2@none", 4, sensing, {"launch_plan_s": 0.0}, 1.0)
     assert hit
-    hit, closest = _f3_2_start(sensing, 3.0)
+    hit, closest, _ = filtered_law("F3-2@none", 4, sensing, {"launch_plan_s": 3.0}, 1.0)
     assert not hit and closest > 0.45, closest
 
 

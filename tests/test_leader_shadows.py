@@ -71,35 +71,14 @@ def test_shadows_exist_only_for_the_leader_by_message_under_the_autopilot_model(
     assert FormationBatch(EnvConfig(scenario="F1", sensing="acoustic"), 1)._shadows is None  # no filter
 
 
-def _f2_3_law(model):
-    """F2-3 without limits, evaluation seed 0 (start perturbed by 0.5 m), the three-input law under the filter and
-    acoustic sensing for 10 s: (collided, closest approach of any two vehicles)."""
-    from agents.evaluate import episode_scenario, make_controller, resolve_spec
-    from auvform_env.parallel_env import parallel_env
-
-    scen = episode_scenario(resolve_spec("F2-3@none"), 0, "none", 0.5)
-    ctrl = make_controller("lyapunov-3in+cbf", EnvConfig(limits="none", sensing="acoustic"))
-    env = parallel_env(scen, limits="none", safety_filter="cbf", sensing="acoustic", n_neighbours=3,
-                       cbf={"msg_model": model}, duration=10.0, on_collision="continue")  # fmt: skip
-    obs, _ = env.reset(seed=0)
-    ctrl.reset(0)
-    agents = list(env.possible_agents)
-    hit, closest = False, np.inf
-    while env.agents:
-        act = np.asarray(ctrl.act(np.stack([obs[a] for a in agents])), dtype=np.float32)
-        obs, _, _, _, info = env.step({a: act[i] for i, a in enumerate(agents)})
-        closest = min(closest, *(info[a]["min_separation"] for a in agents))
-        hit = hit or any(info[a]["collision"] for a in agents)
-    return hit, closest
-
-
-def test_the_autopilot_prediction_keeps_the_followers_off_the_turning_leader():
+def test_the_autopilot_prediction_keeps_the_followers_off_the_turning_leader(filtered_law):
     """F2-3@none seed 0 under acoustic sensing: with the message's constant twist the filtered law is hit at 8.3 s,
     after the leader's corner; flown on under its autopilot the leader's row is where the leader is, and the
     closest approach is 0.80 m."""
-    hit, _ = _f2_3_law("twist")
+    opts = {"on_collision": "continue"}
+    hit, _, _ = filtered_law("F2-3@none", 0, "acoustic", {"msg_model": "twist"}, 10.0, **opts)
     assert hit
-    hit, closest = _f2_3_law("autopilot")
+    hit, _, closest = filtered_law("F2-3@none", 0, "acoustic", {"msg_model": "autopilot"}, 10.0, **opts)
     assert not hit and closest > 0.6, closest
 
 
