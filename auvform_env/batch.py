@@ -256,7 +256,7 @@ class FormationBatch:
         if self._filter_on:
             reset_filter_state(self.filter_memory, idx)
         if self._shadows is not None:
-            self._shadows.reset_envs(idx, [new[b] for b in idx], self.y, max(s.duration for s in new.values()) + margin)
+            self._shadows.reset_envs(idx, [new[b] for b in idx], self.y, margin)
         if self._plan_on:
             c = self.config
             self._plan[idx] = launch_plan([new[b] for b in idx], self._plan.shape[1], dt, c.substeps, c.rmap,

@@ -111,14 +111,15 @@ class LeaderShadows:
         self._aux = np.zeros((B * R, 1, N_AUX))
         self._ok = np.ones(B * R, dtype=bool)
 
-    def reset_envs(self, idx, scenarios, y, t_end: float) -> None:
+    def reset_envs(self, idx, scenarios, y, margin: float) -> None:
         """New episodes in the envs idx (scenarios[i] that of idx[i], y (B, 6 + 6N) their start states): every
-        shadow at the leader's start (a valid state to fly until its first message), none holding a message."""
+        shadow at the leader's start (a valid state to fly until its first message), none holding a message. The
+        paths are compiled for the episode plus ``margin`` (s), as the env's own."""
         R = self.R
         for b, s in zip(idx, scenarios):
             nominal = nominal_mission(s)
             for r in range(R):
-                self.packer.pack_env(b * R + r, nominal, t_end)
+                self.packer.pack_env(b * R + r, nominal, s.duration + margin)
         self.y[idx] = y[idx, None, :6]
         self._t.reshape(-1, R)[idx] = 0.0
         self.sent[idx] = -np.inf
