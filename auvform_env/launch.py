@@ -19,11 +19,11 @@ docs/results/safety.md).
 The same holds after the launch. Under acoustic sensing every message carries the leader's whole state (pose and
 body twist) at its send time, and the leader's autopilot reads only that state and the path. So from each
 message a follower can fly the leader on, under the nominal mission, to the present: :class:`LeaderShadows`
-keeps one such *shadow* of the leader per message of the last ``MSG_SHADOWS`` broadcasts, stepped with the env's
-world step. Without disturbance, current or parameter change a shadow is the leader to rounding at every age;
-with them its error is the leader's own tracking error about the path, bounded by its autopilot, where the
-constant-twist dead reckoning of the message drifts without bound as the leader turns (the arc's miss grows as
-tau^2; 3-4 m at 4.4 s on F2-3, docs/results/safety.md). The safety filter's leader by message reads it
+keeps one such *shadow* of the leader per message a follower may still read (up to ``MSG_SHADOWS``), stepped
+with the env's world step. Without disturbance, current or parameter change a shadow is the leader to rounding at
+every age; with them its error is the leader's own tracking error about the path, bounded by its autopilot, where
+the constant-twist dead reckoning of the message drifts without bound as the leader turns (the arc's miss grows
+as tau^2; 3-4 m at 4.4 s on F2-3, docs/results/safety.md). The safety filter's leader by message reads it
 (:mod:`auvform_env.safety`, ``msg_model``).
 """
 
@@ -37,7 +37,7 @@ from .pack import WorldPacker, initial_state, pack
 from .world import MODE_VELOCITY, N_AUX, advance, advance_parallel
 
 PLAN_WIDTH = 6  # x, y (m), vx, vy (m/s), ax, ay (m/s^2): the leader in the earth frame
-MSG_SHADOWS = 4  # shadows per env: a held message up to 3 broadcasts old (3 losses in a row: 1e-3 at 10 % loss)
+MSG_SHADOWS = 4  # shadows per env: the newest broadcast and up to three older messages a follower still reads
 COMPACT_MIN_ROWS = 1024  # from this many shadows on, only those still readable are flown (LeaderShadows.step)
 
 
@@ -94,9 +94,9 @@ def launch_plan(scenarios, n_steps: int, dt: float, substeps: int, rmap: str, le
 class LeaderShadows:
     """The leader flown on from each of its last R broadcasts under its autopilot, on the nominal mission
     (module docstring), for B envs: ``y`` (B, R, 6) the shadows' states (x, y, phi, u, v, r) now, ``sent`` (B, R)
-    the send time of each shadow's message (-inf: none). Message k of an env (counted from its reset) is shadow
-    k mod R. :meth:`step` advances every shadow by one control period with the env's world step;
-    :meth:`record` starts a shadow at each new broadcast, from the state the message carries."""
+    the send time of each shadow's message (-inf: none). :meth:`step` advances every shadow by one control period
+    with the env's world step; :meth:`record` starts a shadow at each new broadcast, from the state the message
+    carries, in a shadow no follower can still read (the oldest if every one can)."""
 
     def __init__(self, num_envs: int, n_followers: int, shadows: int = MSG_SHADOWS):
         B, R = num_envs, shadows
@@ -153,13 +153,21 @@ class LeaderShadows:
                                                        dt / substeps, substeps, self._aux[:nb], self._ok[:nb],
                                                        threads)  # fmt: skip
 
-    def record(self, n_sends, y, t) -> None:
+    def record(self, n_sends, y, t, read=None) -> None:
         """Start the shadow of every broadcast made since the last call: an env whose sensor count n_sends (B,)
-        is ahead of its recorded count broadcast the leader's y[b, :6] at t[b] (one per control period)."""
+        is ahead of its recorded count broadcast the leader's y[b, :6] at t[b] (one per control period). It takes
+        a shadow that holds no message or one of no send time in ``read`` (B, M: the messages a follower holds,
+        last used or has in flight, -inf for none), else the oldest: under bursty loss a follower may hold a
+        message many broadcasts old (F2-3@none seed 7: 8.6 s, four losses in a row), and its shadow must outlive
+        newer ones that nobody reads."""
         new = np.flatnonzero(n_sends > self.count)
         if not len(new):
             return
-        r = (n_sends[new] - 1) % self.R
+        sent = self.sent[new]
+        readable = np.isfinite(sent)
+        if read is not None:
+            readable &= (sent[:, :, None] == read[new, None, :]).any(axis=2)
+        r = np.argmin(np.where(readable, sent, -np.inf), axis=1)  # the first unreadable, else the oldest
         self.y[new, r] = y[new, :6]
         self._t.reshape(-1, self.R)[new, r] = t[new]
         self.sent[new, r] = t[new]

@@ -112,12 +112,12 @@ one more row, predicted from the message to the present (``msg_model``):
 - ``"autopilot"`` (the default since session 14): the message holds the leader's whole state, and the leader's
   autopilot reads only that state and its path, which every vehicle carries with the mission (as for the launch
   plan, below). So the leader is flown on from the message under its autopilot on the nominal mission, with the
-  env's world step (:class:`auvform_env.launch.LeaderShadows`, one shadow per broadcast of the last four). With
+  env's world step (:class:`auvform_env.launch.LeaderShadows`, one shadow per message still read, up to four). With
   no disturbance, current or parameter change the row is the leader to rounding at any age; with them it is off
   by the leader's own tracking error about its path, which its autopilot bounds (0.16 m under `current`'s 0.3
   m/s), and by a disturbance window's push (up to 3.6 m on `disturbance@realistic`, revealed by the next
-  message). A message older than the last four broadcasts (three or more lost in a row) has no shadow: its
-  row falls back to the twist.
+  message). A follower whose message has no shadow left (four other messages read at once) falls back to
+  the twist.
 - ``"twist"`` (sessions 11-13): dead-reckoned under the message's constant twist (the arc of
   :func:`~auvform_env.dynamics.twist_arc`, as the law's estimator does). Its miss grows with the age as the
   leader turns: 3-4 m at 4.4 s on F2-3, where the filtered law was hit after the corner.
@@ -763,7 +763,7 @@ def _remember(m, ts, s_msg, s_msg_t, b, j):
 @inlined
 def _shadow_slot(sh_sent, b, ts):
     """The shadow of env b flown from the message sent at ts (:class:`~auvform_env.launch.LeaderShadows`), or
-    -1 when it is no longer kept (more broadcasts since than shadows)."""
+    -1 when it is no longer kept (its shadow went to a newer message)."""
     for i in range(sh_sent.shape[1]):
         if sh_sent[b, i] == ts:
             return i
