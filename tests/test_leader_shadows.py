@@ -24,10 +24,10 @@ def _shadow_miss(b):
     return e[np.isfinite(sh.sent)].max()
 
 
-def test_each_shadow_is_the_leader_when_nothing_disturbs_it_and_the_ring_keeps_the_last_four():
+def test_each_shadow_is_the_leader_when_nothing_disturbs_it_and_every_message_read_has_one():
     """F2-3 (corners: the leader turns, where constant-twist reckoning misses by metres): every shadow, flown from
     its message's state under the autopilot on the nominal mission, is the leader itself to rounding at every age;
-    after five broadcasts (0, 2, 4, 6, 8 s) message k is shadow k mod 4."""
+    after five broadcasts (0, 2, 4, 6, 8 s) the newest and every message a follower holds have a shadow."""
     b = _acoustic("F2-3", "none")
     sh = b._shadows
     assert sh.sent[0, 0] == 0.0 and np.all(np.isinf(sh.sent[0, 1:]))  # the reset's broadcast
@@ -36,7 +36,9 @@ def test_each_shadow_is_the_leader_when_nothing_disturbs_it_and_the_ring_keeps_t
         b.step(np.zeros((1, b.n, 3)))
         worst = max(worst, _shadow_miss(b))
     assert worst < 1e-9, worst
-    assert np.allclose(sh.sent[0], [8.0, 2.0, 4.0, 6.0], atol=1e-9) and sh.count[0] == 5
+    held = b.sensing.out.msg_sent_t[0]
+    assert sh.count[0] == 5 and np.isclose(sh.sent[0], 8.0).any()
+    assert all((sh.sent[0] == ts).any() for ts in np.concatenate([held, b.filter_memory.msg_t[0]]))
 
 
 def test_under_a_current_a_shadow_misses_by_the_leaders_tracking_error_not_by_its_age():
@@ -127,3 +129,27 @@ def test_flying_only_the_readable_shadows_changes_nothing(monkeypatch):
     assert np.array_equal(y_all, y_some)
     assert np.array_equal(sh_all[readable], sh_some[readable])
     assert 0 < readable.sum() < readable.size  # some shadows were left behind, so the rule was exercised
+
+
+def test_a_new_broadcast_takes_a_shadow_nobody_reads_else_the_oldest():
+    """Shadows hold the messages sent at 12, 14, 16 and 18 s; the followers read 12 (held after four losses), 16
+    and 18: the broadcast at 20 s takes 14's shadow, and 12's survives. With every one read it takes the oldest."""
+    from auvform_env.launch import LeaderShadows
+
+    sh = LeaderShadows(1, 2)
+    sh.sent[0] = (12.0, 14.0, 16.0, 18.0)
+    sh.count[0] = 4
+    y = np.arange(18.0).reshape(1, 18)
+    sh.record(np.array([5]), y, np.array([20.0]), read=np.array([[12.0, 16.0, 18.0, -np.inf]]))
+    assert np.array_equal(sh.sent[0], [12.0, 20.0, 16.0, 18.0]) and np.array_equal(sh.y[0, 1], y[0, :6])
+    sh.record(np.array([6]), y, np.array([22.0]), read=np.array([[12.0, 16.0, 18.0, 20.0]]))
+    assert np.array_equal(sh.sent[0], [22.0, 20.0, 16.0, 18.0]) and sh.count[0] == 6
+
+
+def test_under_bursty_loss_a_follower_many_messages_behind_keeps_its_shadow(filtered_law):
+    """F2-3@none seed 7 under a Gilbert-Elliott channel (mean loss 10 %): follower 4 holds a message 8.6 s old after
+    four losses in a row while the others read two newer ones. When the newest four broadcasts took the shadows its
+    row fell back to the twist and the leader hit it at 20.6 s; its shadow is kept now and it passes 0.76 m off."""
+    bursty = {"mode": "acoustic", "acoustic": {"burst": True}}
+    hit, _, closest = filtered_law("F2-3@none", 7, bursty, None, 21.0, on_collision="continue")
+    assert not hit and closest > 0.6, closest
