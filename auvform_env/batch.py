@@ -318,10 +318,12 @@ class FormationBatch:
             floor = np.minimum(np.where(out.have_msg, out.msg_sent_t, -np.inf), mem.msg_t).min(axis=1)
             self._shadows.step(self.gains, self.plant, self.limits, self.config.control_dt, self.config.substeps,
                                floor)  # fmt: skip
-            st = self.sensing.state  # the messages still in flight to a follower can be read when they arrive
-            flying = np.where(np.isfinite(st.fl_arr), st.fl_sent, -np.inf).reshape(B, -1)
-            read = np.concatenate([np.where(out.have_msg, out.msg_sent_t, -np.inf), mem.msg_t, flying], axis=1)
-            self._shadows.record(st.n_sends, self.y, self.t, read)
+            st = self.sensing.state
+            if (st.n_sends > self._shadows.count).any():  # some env broadcast (each every 100 periods)
+                # the messages still in flight to a follower can be read when they arrive
+                flying = np.where(np.isfinite(st.fl_arr), st.fl_sent, -np.inf).reshape(B, -1)
+                read = np.concatenate([np.where(out.have_msg, out.msg_sent_t, -np.inf), mem.msg_t, flying], axis=1)
+                self._shadows.record(st.n_sends, self.y, self.t, read)
         out = outcome_buffers(B, N)
         outcome(self.errors, a, self.pos_err, self.min_sep, self.seen.nearest, self._ok, self.seen.finite, self.steps,
                 self.max_steps, self.reward_rec, out, self.done)  # fmt: skip
