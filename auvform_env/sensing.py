@@ -362,7 +362,7 @@ class SensingState(NamedTuple):
     n_lost: np.ndarray  # (B, N) int64 of which lost (channel, out of range or ring full)
     n_recv: np.ndarray  # (B, N) int64 messages delivered
     n_full: np.ndarray  # (B, N) int64 of the lost ones, lost because the ring was full (never, by its size)
-    work: np.ndarray  # (B, N, 4) scratch: measured range, bearing, heading, valid of each other follower
+    work: np.ndarray  # (B, N, 5) scratch: measured range, body-frame offset (2), valid, true bearing (or NaN)
 
 
 class SensingNoise(NamedTuple):
@@ -401,7 +401,7 @@ def sensing_state(B: int, N: int, M: int) -> SensingState:
     z = lambda *s: np.zeros(s, dtype=np.int64)  # noqa: E731
     return SensingState(np.zeros(B), z(B), z(B), np.zeros((B, N), dtype=bool), np.full((B, N, M), np.inf),
                         np.zeros((B, N, M)), np.zeros((B, N, M, 6)), z(B, N), z(B, N), z(B, N), z(B, N),
-                        np.zeros((B, N, 4)))  # fmt: skip
+                        np.zeros((B, N, 5)))  # fmt: skip
 
 
 def sensed_buffers(B: int, N: int, K: int) -> Sensed:
@@ -447,18 +447,31 @@ def refill_noise(noise: SensingNoise, scan_rngs, msg_rngs, need: int = RESERVE) 
 
 # ---------------------------------------------------------------------------------------------- kernels
 @inlined
-def _measure(dx, dy, dphi, c, s, n1, n2, n3, sig_r0, sig_rf, sig_b, sig_h, rng, half_fov):
-    """Noisy (range, bearing, heading) of a target at earth offset (dx, dy), heading offset dphi, seen from a
-    follower of heading (cos, sin) = (c, s); visible when the true range <= rng and |true bearing| <= half_fov."""
+def _scan_range(dx, dy, c, s, n1, sig_r0, sig_rf, rng, half_fov):
+    """A target at earth offset (dx, dy) seen from a follower of heading (cos, sin) = (c, s): whether it is
+    visible (true range <= rng and |true bearing| <= half_fov), its noisy range, its body-frame offset (rx, ry)
+    and its true bearing (NaN when not computed). An all-round scanner (half_fov >= pi) needs no bearing to
+    decide visibility (|atan2| <= pi always), and :func:`_scan_angles` computes it only for the targets the
+    scan reports (the leader and K of the N - 1 others): a third of a scan's time at N = 16, the same bits."""
     rx = c * dx + s * dy
     ry = -s * dx + c * dy
     rho = np.sqrt(rx * rx + ry * ry)
-    beta = np.arctan2(ry, rx)
-    ok = (rho <= rng) and (np.abs(beta) <= half_fov)
-    rm = max(rho + (sig_r0 + sig_rf * rho) * n1, 0.0)
-    bm = jit_wrap_angle(beta + sig_b * n2)
-    hm = jit_wrap_angle(dphi + sig_h * n3)
-    return ok, rm, bm, hm
+    if half_fov >= math.pi:
+        beta = np.nan
+        ok = rho <= rng
+    else:
+        beta = np.arctan2(ry, rx)
+        ok = (rho <= rng) and (np.abs(beta) <= half_fov)
+    return ok, max(rho + (sig_r0 + sig_rf * rho) * n1, 0.0), rx, ry, beta
+
+
+@inlined
+def _scan_angles(rx, ry, beta, dphi, n2, n3, sig_b, sig_h):
+    """The noisy bearing and relative heading of a target :func:`_scan_range` measured (bearing computed here
+    when it did not)."""
+    if np.isnan(beta):
+        beta = np.arctan2(ry, rx)
+    return jit_wrap_angle(beta + sig_b * n2), jit_wrap_angle(dphi + sig_h * n3)
 
 
 @jitable
@@ -518,10 +531,11 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
                 xj, yj, pj = y[b, o], y[b, o + 1], y[b, o + 2]
                 c, s = np.cos(pj), np.sin(pj)
                 base = 3 * n * j
-                ok, rm, bm, hm = _measure(xl - xj, yl - yj, pl - pj, c, s, g[base], g[base + 1], g[base + 2],
-                                          P.sig_r0, P.sig_rf, P.sig_b, P.sig_h, P.scan_range, P.half_fov)  # fmt: skip
+                ok, rm, rx, ry, beta = _scan_range(xl - xj, yl - yj, c, s, g[base], P.sig_r0, P.sig_rf,
+                                                   P.scan_range, P.half_fov)  # fmt: skip
                 ld = out.leader[b, j]
                 if ok:
+                    bm, hm = _scan_angles(rx, ry, beta, pl - pj, g[base + 1], g[base + 2], P.sig_b, P.sig_h)
                     ld[0], ld[1], ld[2], ld[3], ld[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
                 else:
                     ld[0] = ld[1] = ld[2] = ld[3] = ld[4] = 0.0
@@ -532,11 +546,10 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
                     if k == j:
                         w[k, 3] = 0.0
                         continue
-                    q = base + 3 * (k + 1 if k < j else k)
-                    ok, rm, bm, hm = _measure(y[b, 6 + 6 * k] - xj, y[b, 7 + 6 * k] - yj, y[b, 8 + 6 * k] - pj, c, s,
-                                              g[q], g[q + 1], g[q + 2], P.sig_r0, P.sig_rf, P.sig_b, P.sig_h,
-                                              P.scan_range, P.half_fov)  # fmt: skip
-                    w[k, 0], w[k, 1], w[k, 2], w[k, 3] = rm, bm, hm, 1.0 if ok else 0.0
+                    ok, rm, rx, ry, beta = _scan_range(y[b, 6 + 6 * k] - xj, y[b, 7 + 6 * k] - yj, c, s,
+                                                       g[base + 3 * (k + 1 if k < j else k)], P.sig_r0, P.sig_rf,
+                                                       P.scan_range, P.half_fov)  # fmt: skip
+                    w[k, 0], w[k, 1], w[k, 2], w[k, 3], w[k, 4] = rm, rx, ry, 1.0 if ok else 0.0, beta
                 for sl in range(K):  # the K smallest measured ranges (lowest index on ties)
                     best = -1
                     for k in range(n):
@@ -544,8 +557,11 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
                             best = k
                     nb = out.nbr[b, j, sl]
                     if best >= 0:
-                        rm, bm = w[best, 0], w[best, 1]
-                        nb[0], nb[1], nb[2], nb[3], nb[4] = rm, bm, w[best, 2], rm * np.cos(bm), rm * np.sin(bm)
+                        q = base + 3 * (best + 1 if best < j else best)
+                        rm = w[best, 0]
+                        bm, hm = _scan_angles(w[best, 1], w[best, 2], w[best, 4], y[b, 8 + 6 * best] - pj, g[q + 1],
+                                              g[q + 2], P.sig_b, P.sig_h)  # fmt: skip
+                        nb[0], nb[1], nb[2], nb[3], nb[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
                         w[best, 3] = 0.0
                         out.nbr_valid[b, j, sl] = True
                         out.nbr_id[b, j, sl] = best

@@ -105,6 +105,52 @@ def test_neighbour_noise_is_the_same_model():
 
 
 # ---------------------------------------------------------------------------------------------- scanner
+@pytest.mark.parametrize("fov", [2.0 * math.pi, math.radians(130.0)])
+def test_scan_against_numpy(fov):
+    """One scan of every follower (leader and the K nearest neighbours by measured range) equals a numpy
+    computation from the true poses and the same pre-drawn normals, bit for bit: all round (visibility by range
+    alone, the bearing computed only for what the scan reports) and through a 130 deg sector."""
+    B, N, K, rng_max = 64, 6, 3, 9.0
+    s = make("scanner", B, N, scanner={"rate_hz": 1.0 / DT, "n_neighbours": K, "fov_rad": fov, "max_range_m": rng_max})
+    y = moving(B, N, 3)
+    t = np.zeros(B)
+    s.refill()
+    g = s.noise.normal[np.arange(B), s.noise.scan_cur].reshape(B, N, N, 3)  # (follower, target, axis)
+    s.reset(t, y)
+    p, wrap = s.spec.scanner, lambda a: a + 2.0 * np.pi * np.floor((np.pi - a) / (2.0 * np.pi))
+    pose = np.stack([y[:, 0:3]] + [y[:, 6 + 6 * k : 9 + 6 * k] for k in range(N)], axis=1)  # leader first
+    n_seen = n_hidden = 0
+    for j in range(N):
+        xj, yj, pj = pose[:, j + 1, 0], pose[:, j + 1, 1], pose[:, j + 1, 2]
+        c, sn = np.cos(pj), np.sin(pj)
+        others = [0] + [1 + k for k in range(N) if k != j]  # the noise rows: leader, then followers in order
+        meas = []
+        for q, m in enumerate(others):
+            dx, dy = pose[:, m, 0] - xj, pose[:, m, 1] - yj
+            rx, ry = c * dx + sn * dy, -sn * dx + c * dy
+            rho, beta = np.sqrt(rx * rx + ry * ry), np.arctan2(ry, rx)
+            ok = (rho <= rng_max) & (np.abs(beta) <= 0.5 * fov)
+            rm = np.maximum(rho + (p.sigma_range_m + p.sigma_range_frac * rho) * g[:, j, q, 0], 0.0)
+            bm = wrap(beta + p.sigma_bearing_rad * g[:, j, q, 1])
+            hm = wrap(pose[:, m, 2] - pj + p.sigma_heading_rad * g[:, j, q, 2])
+            meas.append((ok, np.stack([rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)], axis=1)))
+        ok0, m0 = meas[0]
+        np.testing.assert_array_equal(s.out.leader_valid[:, j], ok0)
+        np.testing.assert_array_equal(s.out.leader[:, j], np.where(ok0[:, None], m0, 0.0))
+        for b in range(B):
+            cand = sorted((meas[q][1][b, 0], q) for q in range(1, N) if meas[q][0][b])[:K]  # ties: lowest index
+            for sl in range(K):
+                if sl < len(cand):
+                    q = cand[sl][1]
+                    assert s.out.nbr_valid[b, j, sl] and s.out.nbr_id[b, j, sl] == others[q] - 1
+                    np.testing.assert_array_equal(s.out.nbr[b, j, sl], meas[q][1][b])
+                else:
+                    assert not s.out.nbr_valid[b, j, sl] and s.out.nbr_id[b, j, sl] == -1
+            n_seen += len(cand)
+            n_hidden += sum(not meas[q][0][b] for q in range(1, N))
+    assert n_seen > 0.3 * B * N * K and n_hidden > 0.05 * B * N * (N - 1)  # both branches exercised
+
+
 @pytest.mark.parametrize("rate", [5.0, 3.0, 50.0, 100.0])
 def test_scanner_zero_order_hold(rate):
     """The held scan changes only at the first control step >= each k / rate_hz, and then always."""
