@@ -10,7 +10,8 @@ Prints:
     Targets: sensed / ideal >= 0.70, ours / VMAS >= 3.
 (b) K = 3 at N in (5, 16, 64): the cost of the O(N^2) neighbour selection and scan, the same three sides.
 (c) where a sensed step's time goes, per kernel (ms per step, the batch's calls timed one by one): the world
-    integration, the noise refill (draws), the one perception kernel (``sense_and_perceive``: the true errors,
+    integration, the noise refill (draws for every env whose block runs low, also when a reset's call finds it
+    so), the one perception kernel (``sense_and_perceive``: the true errors,
     the sensors and layout 2), rewards and ends (``outcome``), resets of ended envs (``reset_envs``, with their
     own perception calls), the rest (action checks, info copies). It runs at
     least ``--profile-steps`` steps and long enough for two refills of the scanner's noise blocks (3 N^2 normals
@@ -177,12 +178,14 @@ def profile(B, N, min_steps):
     finally:
         for tm in timers:
             tm.restore()
-    # the perception kernel runs inside reset_envs too: a reset's share is its own, the kernel's the steps'
+    # the perception kernel runs inside reset_envs too: a reset's share is its own, the kernel's the steps'. The
+    # refill is not a reset's: whichever call finds the blocks low tops up every env's, so all of it is its own line
     perception = timers[3].total - timers[3].inside(timers[5])
-    refill = timers[2].total - timers[2].inside(timers[5])
-    parts = {"world (advance)": timers[0].total + timers[1].total, "noise refill (draws)": refill,
-             "perception (true errors, sensors, layout 2; one kernel)": perception - refill,
-             "outcome": timers[4].total, "resets (reset_envs)": timers[5].total}  # fmt: skip
+    refill, refill_in_resets = timers[2].total, timers[2].inside(timers[5])
+    parts = {"world (advance)": timers[0].total + timers[1].total, "noise refill (draws, all envs)": refill,
+             "perception (true errors, sensors, layout 2; one kernel)": perception - (refill - refill_in_resets),
+             "outcome": timers[4].total,
+             "resets (reset_envs, without refills)": timers[5].total - refill_in_resets}  # fmt: skip
     parts["rest (checks, info)"] = total - sum(parts.values())
     ms = 1e3 / steps
     block = batch.sensing.noise.normal.shape[1]
