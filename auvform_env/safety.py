@@ -851,6 +851,73 @@ def _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid,
     return m + 1, psi1 < 0.0, A[m, 0] * n0 + A[m, 1] * n1 > bb[m]
 
 
+@jitable
+def _new_message(msg, msg_sent, sh_y, sh_sent, use_sh, s_msg, s_msg_t, s_msg_a, b, j):
+    """Follower j of env b holds a message it has not used (module docstring, "Leader by message"): how far the
+    last one's prediction missed, by their shadows where both are kept (:func:`_reveal_shadow`), else by the
+    dead reckoning (:func:`_reveal`); the message is remembered either way."""
+    if not (use_sh and _reveal_shadow(sh_y, sh_sent, msg_sent[b, j], s_msg_t, s_msg_a, b, j)):
+        _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
+    else:
+        _remember(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, b, j)
+
+
+@jitable
+def _leader_row(A, bb, nbr, rid, m, planned, plan, k, use_msg, have_msg, msg, msg_sent, msg_age, s_msg_a, use_sh,
+                sh_y, sh_sent, b, j, x, y_, phi, u, v, r, dist, rec, k1, k0, k1r, k0r, n0, n1):  # fmt: skip
+    """The leader's row that the neighbour block does not give, for follower j of env b at (x, y_, phi) moving at
+    (u, v, r): while ``planned``, its launch plan at period k (ideal sensing's distance and rates; module
+    docstring, "Launch plan"); else, under acoustic sensing, its last message, flown on by its shadow where kept
+    (:func:`_message_row`). Added to the QP by :func:`_add_row`; returns (rows now, the row closes faster than
+    psi_1 >= 0 allows, the nominal command violates it, the plan's row index or -1, the plan's row closes)."""
+    if planned:
+        dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _plan_row(plan[b, k], x, y_, phi, u, v, r, rec.dist, rec, rec.k1,
+                                                              rec.k0, rec.k1_rec, rec.k0_rec)  # fmt: skip
+        q = m
+        m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
+        return m, cl, vi, q, cl
+    if use_msg and have_msg[b, j]:
+        i = _shadow_slot(sh_sent, b, msg_sent[b, j]) if use_sh else -1
+        m_b, tau_r = (sh_y[b, i], 0.0) if i >= 0 else (msg[b, j], msg_age[b, j])
+        dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _message_row(m_b, tau_r, msg_age[b, j], s_msg_a[b, j], x, y_, phi,
+                                                                 u, v, r, dist, rec, k1, k0, k1r, k0r)  # fmt: skip
+        m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
+        return m, cl, vi, -1, False
+    return m, False, False, -1, False
+
+
+@jitable
+def _correct(u_in, b, j, x, y_, phi, u, v, r, n0, n1, violated, closing, q_plan, th, A, bb, m, nbr, rid, best, fut,
+             plan, k, tb, dt, rec, plant, s_det, s_det_t, s_stall, s_side, active, infeasible, corr):  # fmt: skip
+    """The filtered command of follower j of env b, written into u_in (module docstring): the QP's point where a
+    row is violated (after a detour's turn when the follower is stalled, "Deadlock"), the nominal (n0, n1)
+    otherwise; then the backup ("Backup") where a row closes faster than psi_1 >= 0 allows, the QP is infeasible
+    or the authority th is low, with the planned leader (row q_plan) predicted over the horizon from its plan
+    at period k. Sets infeasible, active and corr (the surge/sway correction, m/s)."""
+    lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
+    if violated:
+        if rec.dt_after > 0.0:
+            n0, n1 = _detour(n0, n1, A, bb, m, nbr, rid, u, v, b, j, tb, dt, rec, s_det, s_det_t, s_stall, s_side)
+        x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
+    else:  # the planned leader closes in: its predicted clearance is checked (docstring, "Launch plan")
+        x0, x1, ok = n0, n1, True
+    infeasible[b, j] = not ok
+    # a follower of low authority brakes late whatever psi_1 says: then every acting period is checked
+    if rec.horizon > 0.0 and (closing or not ok or th < 1.0):
+        nf = 0
+        if q_plan >= 0 and q_plan < m and rid[q_plan] == 0:  # the planned leader over the horizon
+            nf = _plan_ahead(plan, b, k, x, y_, phi, dt, fut)
+        rc_nom = u_in[b, j, 2]
+        x0, x1, rc, _ = _backup(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th, fut[:nf],
+                                q_plan if nf > 0 else -1, rec.dist if nf > 0 else rec.r_safe)  # fmt: skip
+        u_in[b, j, 2] = rc
+        active[b, j] = violated or rc != rc_nom or x0 != n0 or x1 != n1
+    du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
+    u_in[b, j, 0] = x0 * rec.s_u
+    u_in[b, j, 1] = x1 * rec.s_v
+    corr[b, j] = math.sqrt(du * du + dv * dv)
+
+
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
             msg_sent, msg_age, have_msg, use_msg, sh_y, sh_sent, use_sh, plan, steps, plan_use, use_plan,
             n_chunks):  # fmt: skip
@@ -889,13 +956,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
                 # closing: some vehicle closes faster than the velocity-level condition allows
-                m, violated, closing, q_plan, plan_closing = 0, False, False, -1, False
-                if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:
-                    # a new message: how far the last one's prediction missed (also under the plan, for after it)
-                    if not (use_sh and _reveal_shadow(sh_y, sh_sent, msg_sent[b, j], s_msg_t, s_msg_a, b, j)):
-                        _reveal(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, s_msg_a, b, j)
-                    else:
-                        _remember(msg[b, j], msg_sent[b, j], s_msg, s_msg_t, b, j)
+                m, violated, closing = 0, False, False
+                if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:  # also under the plan, for after it
+                    _new_message(msg, msg_sent, sh_y, sh_sent, use_sh, s_msg, s_msg_t, s_msg_a, b, j)
                 planned = False
                 if use_plan:  # under acoustic sensing, until a message from after the start (docstring)
                     planned = steps[b] < plan_use or (use_msg and not s_msg_t[b, j] > 0.0 and steps[b] < 2 * plan_use)
@@ -917,21 +980,11 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
                     m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
                     closing, violated = closing or cl, violated or vi
-                if planned:
-                    dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _plan_row(plan[b, steps[b]], y[b, o], y[b, o + 1], phi,
-                                                                          u, v, r, rec.dist, rec, rec.k1, rec.k0,
-                                                                          rec.k1_rec, rec.k0_rec)
-                    q_plan = m
-                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
-                    closing, violated, plan_closing = closing or cl, violated or vi, cl
-                elif use_msg and have_msg[b, j]:
-                    i = _shadow_slot(sh_sent, b, msg_sent[b, j]) if use_sh else -1
-                    m_b, tau_r = (sh_y[b, i], 0.0) if i >= 0 else (msg[b, j], msg_age[b, j])
-                    dx, dy, wu, wv, ax, ay, a0, a1, rhs, psi1 = _message_row(
-                        m_b, tau_r, msg_age[b, j], s_msg_a[b, j], y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1,
-                        k0, k1r, k0r)  # fmt: skip
-                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, 0, n0, n1)
-                    closing, violated = closing or cl, violated or vi
+                m, cl, vi, q_plan, plan_closing = _leader_row(
+                    A, bb, nbr, rid, m, planned, plan, steps[b], use_msg, have_msg, msg, msg_sent, msg_age, s_msg_a,
+                    use_sh, sh_y, sh_sent, b, j, y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1, k0, k1r, k0r, n0,
+                    n1)  # fmt: skip
+                closing, violated = closing or cl, violated or vi
                 s_phi[b, j] = phi
                 active[b, j] = violated
                 infeasible[b, j] = False
@@ -940,30 +993,10 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     s_det[b, j], s_stall[b, j] = -1, 0.0
                     if not (plan_closing and rec.horizon > 0.0):
                         continue  # a no-op, bit for bit
-                lo0, hi0, lo1, hi1 = _command_box(u, v, r, rec, plant)
-                if violated:
-                    if rec.dt_after > 0.0:
-                        n0, n1 = _detour(n0, n1, A, bb, m, nbr, rid, u, v, b, j, tb, dt, rec, s_det, s_det_t,
-                                         s_stall, s_side)  # fmt: skip
-                    x0, x1, ok = qp2(n0, n1, A, bb, m, lo0, hi0, lo1, hi1, best)
-                else:  # the planned leader closes in: its predicted clearance is checked (docstring, "Launch plan")
-                    x0, x1, ok = n0, n1, True
-                infeasible[b, j] = not ok
                 th = s_theta[b, j] if adapt and s_theta[b, j] < AUTH_DETECT else 1.0
-                # a follower of low authority brakes late whatever psi_1 says: then every acting period is checked
-                if rec.horizon > 0.0 and (closing or not ok or th < 1.0):
-                    nf = 0
-                    if q_plan >= 0 and q_plan < m and rid[q_plan] == 0:  # the planned leader over the horizon
-                        nf = _plan_ahead(plan, b, steps[b], y[b, o], y[b, o + 1], phi, dt, fut)
-                    rc_nom = u_in[b, j, 2]
-                    x0, x1, rc, _ = _backup(x0, x1, rc_nom, u, v, r, nbr, m, lo0, hi0, lo1, hi1, rec, th,
-                                            fut[:nf], q_plan if nf > 0 else -1, rec.dist if nf > 0 else rec.r_safe)
-                    u_in[b, j, 2] = rc
-                    active[b, j] = violated or rc != rc_nom or x0 != n0 or x1 != n1
-                du, dv = x0 * rec.s_u - u_in[b, j, 0], x1 * rec.s_v - u_in[b, j, 1]
-                u_in[b, j, 0] = x0 * rec.s_u
-                u_in[b, j, 1] = x1 * rec.s_v
-                corr[b, j] = math.sqrt(du * du + dv * dv)
+                _correct(u_in, b, j, y[b, o], y[b, o + 1], phi, u, v, r, n0, n1, violated, closing, q_plan, th, A, bb,
+                         m, nbr, rid, best, fut, plan, steps[b], tb, dt, rec, plant, s_det, s_det_t, s_stall, s_side,
+                         active, infeasible, corr)  # fmt: skip
 
 
 _filter_serial = kernel(_filter)
