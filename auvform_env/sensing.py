@@ -474,6 +474,148 @@ def _scan_angles(rx, ry, beta, dphi, n2, n3, sig_b, sig_h):
     return jit_wrap_angle(beta + sig_b * n2), jit_wrap_angle(dphi + sig_h * n3)
 
 
+@inlined
+def _reset_sensors(b, tb, n, K, M, y, P, st, nz, out):
+    """Env b starts over at tb: no scan or message held, nothing in flight, the counters at 0; under the launch
+    sync every follower holds the leader's state at tb (age 0, not a broadcast), and a bursty channel starts in
+    its stationary state."""
+    st.t0[b] = tb
+    st.n_scans[b] = 0
+    st.n_sends[b] = 0
+    for j in range(n):
+        for m in range(M):
+            st.fl_arr[b, j, m] = np.inf
+        st.n_sent[b, j] = st.n_lost[b, j] = st.n_recv[b, j] = st.n_full[b, j] = 0
+        out.have_msg[b, j] = False
+        out.msg_age[b, j] = 0.0
+        out.msg_sent_t[b, j] = 0.0
+        for q in range(6):
+            out.msg[b, j, q] = 0.0
+        out.leader_valid[b, j] = False
+        out.scan_t[b, j] = tb
+        for q in range(5):
+            out.leader[b, j, q] = 0.0
+        for k in range(K):
+            out.nbr_valid[b, j, k] = False
+            out.nbr_id[b, j, k] = -1
+            for q in range(5):
+                out.nbr[b, j, k, q] = 0.0
+    if P.ac_on and P.sync:  # the launch sync: the leader's state at reset, age 0 (not a broadcast)
+        for j in range(n):
+            out.have_msg[b, j] = True
+            out.msg_sent_t[b, j] = tb
+            for q in range(6):
+                out.msg[b, j, q] = y[b, q]
+    if P.ac_on and P.burst_on:  # stationary initial channel states
+        row = nz.msg_cur[b]
+        nz.msg_cur[b] = row + 1
+        for j in range(n):
+            st.bad[b, j] = nz.uniform[b, row, 2 * j] < P.pi_bad
+
+
+@inlined
+def _scan_follower(b, j, n, K, tb, xl, yl, pl, y, g, P, st, out):
+    """Follower j's scan of env b at tb (the leader at (xl, yl, pl)) with the scan's normals g (3 N^2: target q's
+    range, bearing, heading at 3 n j + 3 q, the leader first): the leader and the K nearest other followers by
+    measured range."""
+    o = 6 + 6 * j
+    xj, yj, pj = y[b, o], y[b, o + 1], y[b, o + 2]
+    c, s = np.cos(pj), np.sin(pj)
+    base = 3 * n * j
+    ok, rm, rx, ry, beta = _scan_range(xl - xj, yl - yj, c, s, g[base], P.sig_r0, P.sig_rf,
+                                       P.scan_range, P.half_fov)  # fmt: skip
+    ld = out.leader[b, j]
+    if ok:
+        bm, hm = _scan_angles(rx, ry, beta, pl - pj, g[base + 1], g[base + 2], P.sig_b, P.sig_h)
+        ld[0], ld[1], ld[2], ld[3], ld[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
+    else:
+        ld[0] = ld[1] = ld[2] = ld[3] = ld[4] = 0.0
+    out.leader_valid[b, j] = ok
+    out.scan_t[b, j] = tb
+    w = st.work[b]
+    for k in range(n):
+        if k == j:
+            w[k, 3] = 0.0
+            continue
+        ok, rm, rx, ry, beta = _scan_range(y[b, 6 + 6 * k] - xj, y[b, 7 + 6 * k] - yj, c, s,
+                                           g[base + 3 * (k + 1 if k < j else k)], P.sig_r0, P.sig_rf,
+                                           P.scan_range, P.half_fov)  # fmt: skip
+        w[k, 0], w[k, 1], w[k, 2], w[k, 3], w[k, 4] = rm, rx, ry, 1.0 if ok else 0.0, beta
+    for sl in range(K):  # the K smallest measured ranges (lowest index on ties)
+        best = -1
+        for k in range(n):
+            if w[k, 3] > 0.0 and (best < 0 or w[k, 0] < w[best, 0]):
+                best = k
+        nb = out.nbr[b, j, sl]
+        if best >= 0:
+            q = base + 3 * (best + 1 if best < j else best)
+            rm = w[best, 0]
+            bm, hm = _scan_angles(w[best, 1], w[best, 2], w[best, 4], y[b, 8 + 6 * best] - pj, g[q + 1],
+                                  g[q + 2], P.sig_b, P.sig_h)  # fmt: skip
+            nb[0], nb[1], nb[2], nb[3], nb[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
+            w[best, 3] = 0.0
+            out.nbr_valid[b, j, sl] = True
+            out.nbr_id[b, j, sl] = best
+        else:
+            nb[0] = nb[1] = nb[2] = nb[3] = nb[4] = 0.0
+            out.nbr_valid[b, j, sl] = False
+            out.nbr_id[b, j, sl] = -1
+
+
+@inlined
+def _modem_step(b, tb, n, M, y, P, st, nz, out):
+    """The acoustic modem of env b at tb: deliver what is due (the newest send time wins), broadcast when a
+    period has passed (each follower's copy lost with its channel's probability, or beyond range, or with its
+    in-flight ring full), then the held messages' ages."""
+    xl, yl = y[b, 0], y[b, 1]
+    for j in range(n):  # deliver what is due (the newest send time wins)
+        for m in range(M):
+            if st.fl_arr[b, j, m] <= tb + TIME_TOL:
+                st.fl_arr[b, j, m] = np.inf
+                st.n_recv[b, j] += 1
+                if not out.have_msg[b, j] or st.fl_sent[b, j, m] > out.msg_sent_t[b, j]:
+                    out.have_msg[b, j] = True
+                    out.msg_sent_t[b, j] = st.fl_sent[b, j, m]
+                    for q in range(6):
+                        out.msg[b, j, q] = st.fl_msg[b, j, m, q]
+    if tb >= st.t0[b] + st.n_sends[b] * P.msg_period - TIME_TOL:
+        row = nz.msg_cur[b]
+        nz.msg_cur[b] = row + 1
+        while st.t0[b] + st.n_sends[b] * P.msg_period <= tb + TIME_TOL:
+            st.n_sends[b] += 1
+        for j in range(n):
+            o = 6 + 6 * j
+            st.n_sent[b, j] += 1
+            u_tr, u_loss = nz.uniform[b, row, 2 * j], nz.uniform[b, row, 2 * j + 1]
+            if P.burst_on:
+                if st.bad[b, j]:
+                    st.bad[b, j] = not (u_tr < P.p_bg)
+                else:
+                    st.bad[b, j] = u_tr < P.p_gb
+                p_loss = P.loss_bad if st.bad[b, j] else P.loss_good
+            else:
+                p_loss = P.loss
+            d = np.sqrt((y[b, o] - xl) ** 2 + (y[b, o + 1] - yl) ** 2)
+            if u_loss < p_loss or not (d <= P.ac_range):
+                st.n_lost[b, j] += 1
+                continue
+            free = -1
+            for m in range(M):
+                if st.fl_arr[b, j, m] == np.inf:
+                    free = m
+                    break
+            if free < 0:
+                st.n_lost[b, j] += 1
+                st.n_full[b, j] += 1
+                continue
+            st.fl_arr[b, j, free] = tb + d / P.sound_speed + P.packet_s
+            st.fl_sent[b, j, free] = tb
+            for q in range(6):
+                st.fl_msg[b, j, free, q] = y[b, q]
+    for j in range(n):
+        out.msg_age[b, j] = tb - out.msg_sent_t[b, j] if out.have_msg[b, j] else 0.0
+
+
 @jitable
 def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
     """One control step of the sensors of envs[lo:hi] (a compiled function of its own, called once per thread's
@@ -486,39 +628,7 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
         b = envs[i]
         tb = t[b]
         if reset:
-            st.t0[b] = tb
-            st.n_scans[b] = 0
-            st.n_sends[b] = 0
-            for j in range(n):
-                for m in range(M):
-                    st.fl_arr[b, j, m] = np.inf
-                st.n_sent[b, j] = st.n_lost[b, j] = st.n_recv[b, j] = st.n_full[b, j] = 0
-                out.have_msg[b, j] = False
-                out.msg_age[b, j] = 0.0
-                out.msg_sent_t[b, j] = 0.0
-                for q in range(6):
-                    out.msg[b, j, q] = 0.0
-                out.leader_valid[b, j] = False
-                out.scan_t[b, j] = tb
-                for q in range(5):
-                    out.leader[b, j, q] = 0.0
-                for k in range(K):
-                    out.nbr_valid[b, j, k] = False
-                    out.nbr_id[b, j, k] = -1
-                    for q in range(5):
-                        out.nbr[b, j, k, q] = 0.0
-            if P.ac_on and P.sync:  # the launch sync: the leader's state at reset, age 0 (not a broadcast)
-                for j in range(n):
-                    out.have_msg[b, j] = True
-                    out.msg_sent_t[b, j] = tb
-                    for q in range(6):
-                        out.msg[b, j, q] = y[b, q]
-            if P.ac_on and P.burst_on:  # stationary initial channel states
-                row = nz.msg_cur[b]
-                nz.msg_cur[b] = row + 1
-                for j in range(n):
-                    st.bad[b, j] = nz.uniform[b, row, 2 * j] < P.pi_bad
-        xl, yl, pl = y[b, 0], y[b, 1], y[b, 2]
+            _reset_sensors(b, tb, n, K, M, y, P, st, nz, out)
         # ------------------------------------------------------------ scanner
         if P.scan_on and tb >= st.t0[b] + st.n_scans[b] * P.scan_period - TIME_TOL:
             row = nz.scan_cur[b]
@@ -526,97 +636,12 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
             while st.t0[b] + st.n_scans[b] * P.scan_period <= tb + TIME_TOL:
                 st.n_scans[b] += 1
             g = nz.normal[b, row]
+            xl, yl, pl = y[b, 0], y[b, 1], y[b, 2]
             for j in range(n):
-                o = 6 + 6 * j
-                xj, yj, pj = y[b, o], y[b, o + 1], y[b, o + 2]
-                c, s = np.cos(pj), np.sin(pj)
-                base = 3 * n * j
-                ok, rm, rx, ry, beta = _scan_range(xl - xj, yl - yj, c, s, g[base], P.sig_r0, P.sig_rf,
-                                                   P.scan_range, P.half_fov)  # fmt: skip
-                ld = out.leader[b, j]
-                if ok:
-                    bm, hm = _scan_angles(rx, ry, beta, pl - pj, g[base + 1], g[base + 2], P.sig_b, P.sig_h)
-                    ld[0], ld[1], ld[2], ld[3], ld[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
-                else:
-                    ld[0] = ld[1] = ld[2] = ld[3] = ld[4] = 0.0
-                out.leader_valid[b, j] = ok
-                out.scan_t[b, j] = tb
-                w = st.work[b]
-                for k in range(n):
-                    if k == j:
-                        w[k, 3] = 0.0
-                        continue
-                    ok, rm, rx, ry, beta = _scan_range(y[b, 6 + 6 * k] - xj, y[b, 7 + 6 * k] - yj, c, s,
-                                                       g[base + 3 * (k + 1 if k < j else k)], P.sig_r0, P.sig_rf,
-                                                       P.scan_range, P.half_fov)  # fmt: skip
-                    w[k, 0], w[k, 1], w[k, 2], w[k, 3], w[k, 4] = rm, rx, ry, 1.0 if ok else 0.0, beta
-                for sl in range(K):  # the K smallest measured ranges (lowest index on ties)
-                    best = -1
-                    for k in range(n):
-                        if w[k, 3] > 0.0 and (best < 0 or w[k, 0] < w[best, 0]):
-                            best = k
-                    nb = out.nbr[b, j, sl]
-                    if best >= 0:
-                        q = base + 3 * (best + 1 if best < j else best)
-                        rm = w[best, 0]
-                        bm, hm = _scan_angles(w[best, 1], w[best, 2], w[best, 4], y[b, 8 + 6 * best] - pj, g[q + 1],
-                                              g[q + 2], P.sig_b, P.sig_h)  # fmt: skip
-                        nb[0], nb[1], nb[2], nb[3], nb[4] = rm, bm, hm, rm * np.cos(bm), rm * np.sin(bm)
-                        w[best, 3] = 0.0
-                        out.nbr_valid[b, j, sl] = True
-                        out.nbr_id[b, j, sl] = best
-                    else:
-                        nb[0] = nb[1] = nb[2] = nb[3] = nb[4] = 0.0
-                        out.nbr_valid[b, j, sl] = False
-                        out.nbr_id[b, j, sl] = -1
+                _scan_follower(b, j, n, K, tb, xl, yl, pl, y, g, P, st, out)
         # ------------------------------------------------------------ acoustic modem
         if P.ac_on:
-            for j in range(n):  # deliver what is due (the newest send time wins)
-                for m in range(M):
-                    if st.fl_arr[b, j, m] <= tb + TIME_TOL:
-                        st.fl_arr[b, j, m] = np.inf
-                        st.n_recv[b, j] += 1
-                        if not out.have_msg[b, j] or st.fl_sent[b, j, m] > out.msg_sent_t[b, j]:
-                            out.have_msg[b, j] = True
-                            out.msg_sent_t[b, j] = st.fl_sent[b, j, m]
-                            for q in range(6):
-                                out.msg[b, j, q] = st.fl_msg[b, j, m, q]
-            if tb >= st.t0[b] + st.n_sends[b] * P.msg_period - TIME_TOL:
-                row = nz.msg_cur[b]
-                nz.msg_cur[b] = row + 1
-                while st.t0[b] + st.n_sends[b] * P.msg_period <= tb + TIME_TOL:
-                    st.n_sends[b] += 1
-                for j in range(n):
-                    o = 6 + 6 * j
-                    st.n_sent[b, j] += 1
-                    u_tr, u_loss = nz.uniform[b, row, 2 * j], nz.uniform[b, row, 2 * j + 1]
-                    if P.burst_on:
-                        if st.bad[b, j]:
-                            st.bad[b, j] = not (u_tr < P.p_bg)
-                        else:
-                            st.bad[b, j] = u_tr < P.p_gb
-                        p_loss = P.loss_bad if st.bad[b, j] else P.loss_good
-                    else:
-                        p_loss = P.loss
-                    d = np.sqrt((y[b, o] - xl) ** 2 + (y[b, o + 1] - yl) ** 2)
-                    if u_loss < p_loss or not (d <= P.ac_range):
-                        st.n_lost[b, j] += 1
-                        continue
-                    free = -1
-                    for m in range(M):
-                        if st.fl_arr[b, j, m] == np.inf:
-                            free = m
-                            break
-                    if free < 0:
-                        st.n_lost[b, j] += 1
-                        st.n_full[b, j] += 1
-                        continue
-                    st.fl_arr[b, j, free] = tb + d / P.sound_speed + P.packet_s
-                    st.fl_sent[b, j, free] = tb
-                    for q in range(6):
-                        st.fl_msg[b, j, free, q] = y[b, q]
-            for j in range(n):
-                out.msg_age[b, j] = tb - out.msg_sent_t[b, j] if out.have_msg[b, j] else 0.0
+            _modem_step(b, tb, n, M, y, P, st, nz, out)
 
 
 def _step_sensing(t, y, envs, reset, P, st, nz, out, n_chunks):
