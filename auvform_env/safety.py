@@ -28,10 +28,11 @@ where a_j is the neighbour's acceleration: for the leader (which brakes hard aft
 neighbour block is current (ideal and acoustic sensing); the rest, and every a_j of another follower or under
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 
-Under the scanner alpha2 is ``alpha2_scanner`` (10 1/s) instead. There the neighbour block is refreshed once
-per scan (5 Hz: the tracks of :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan
-can reveal at once what went unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4
-s late as a closing speed of ~2 m/s at ~1 m: the velocity-level condition psi_1 = h' + alpha1 h >= 0 is then
+Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead.
+There the neighbour block is refreshed once per scan (5 Hz: the tracks of
+:func:`auvform_env.perceive.track_update`, predicted between scans), and a scan can reveal at once what went
+unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4 s late as a closing speed of
+~2 m/s at ~1 m: the velocity-level condition psi_1 = h' + alpha1 h >= 0 is then
 found violated, and the second-order condition psi_1' + alpha2 psi_1 >= 0 restores it at the rate alpha2.
 At 2 1/s that takes ~0.5 s, 2.5 scans, in which the vehicles close by ~1 m, more than the gap (F2-five@realistic
 seeds 0, 2, 5 collided so); at 10 1/s, within half a scan period. 10 1/s is the velocity loop's K (Eq. 16), the
@@ -249,10 +250,21 @@ class CBFParams:
         Under the scanner modes alpha2_scanner applies instead.
     neighbour_accel (m/s^2): the bound a_nb on a perceived vehicle's acceleration (its controller is not
         known): 0.3 m/s^2, the order of the leader's turning accelerations on the paper's paths (u_d r_d).
-    alpha2_scanner (1/s): alpha2 under the scanner (module docstring): 10 1/s, the velocity loop's K, so that
-        a violation of the velocity-level condition revealed by a scan is restored within half a scan period.
+    alpha2_scanner (1/s): alpha2 under the scanner (module docstring): 20 1/s, so that a violation of the
+        velocity-level condition revealed by a scan is restored within a quarter of a scan period. It was 10 1/s
+        (the velocity loop's K) until session 16, which acted on commands rather than on approaches: the
+        scanner's noisy tracks make the law's and the residual's commands jump, V_c - nu ~2 m/s along d
+        (median over the violated rows of F4@none seed 0), and the row bounds the acceleration K (V_c - nu)
+        toward a vehicle by about (alpha1 alpha2 h + (alpha1 + alpha2) h') / (2 K |d|), which such a jump
+        exceeds with the vehicle 2-4 m away. At 10 1/s the filter acted on 50 % of F4's follower-steps, where
+        no two vehicles come closer than 1.67 m, and cost the residual 8 % of steady RMS. Measured
+        (residual+cbf under the scanner, seeds 0-9, docs/results/targets/README.md, session 16): at 20 1/s
+        F4 +4.6 / +4.2 % over the law (none / realistic limits; +8.2 / +7.3 % at 10), uncertainty@realistic
+        closest 0.47 m; at 40 1/s +4.0 / +3.9 %, closest 0.38 m; at 80 1/s uncertainty@realistic collides: the
+        filter acts once per period dt, and psi_1[k+1] >= (1 - alpha2 dt) psi_1[k] keeps psi_1 >= 0 only for
+        alpha2 dt <= 1 (1.6 at 80 1/s). 20 1/s keeps alpha2 dt = 0.4.
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
-        docstring): 10 1/s, the velocity loop's K as alpha2_scanner; alpha2_recover = alpha2 gives one rate.
+        docstring): 10 1/s, the velocity loop's K; alpha2_recover = alpha2 gives one rate.
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
         commands when that is too small (module docstring, "Backup"): 0.6 s, twice the time in which the fastest
         approach seen (the leader's start transient) closes its distance; 0 turns the backup off.
@@ -277,7 +289,7 @@ class CBFParams:
     alpha1: float = 1.0
     alpha2: float = 4.0
     neighbour_accel: float = 0.3
-    alpha2_scanner: float = 10.0
+    alpha2_scanner: float = 20.0
     alpha2_recover: float = 10.0
     backup_horizon_s: float = 0.6
     adapt_authority: str = "scanner"
