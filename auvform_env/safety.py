@@ -28,7 +28,8 @@ where a_j is the neighbour's acceleration: for the leader (which brakes hard aft
 neighbour block is current (ideal and acoustic sensing); the rest, and every a_j of another follower or under
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 
-Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead.
+Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead,
+and the rows' alpha1 is ``alpha1_scanner`` (2 1/s; alpha1 until session 16).
 There the neighbour block is refreshed once per scan (5 Hz: the tracks of
 :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan can reveal at once what went
 unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4 s late as a closing speed of
@@ -263,6 +264,14 @@ class CBFParams:
         closest 0.47 m; at 40 1/s +4.0 / +3.9 %, closest 0.38 m; at 80 1/s uncertainty@realistic collides: the
         filter acts once per period dt, and psi_1[k+1] >= (1 - alpha2 dt) psi_1[k] keeps psi_1 >= 0 only for
         alpha2 dt <= 1 (1.6 at 80 1/s). 20 1/s keeps alpha2 dt = 0.4.
+    alpha1_scanner (1/s): alpha1 in the second-order rows under the scanner, k1 = alpha1_scanner +
+        alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h: 2 1/s
+        (session 16; alpha1 before). The trigger of the backup's check (a vehicle "closing": h' + alpha1 h < 0)
+        keeps alpha1, the more cautious of the two. A command's jump crosses a row by more than about k0 h /
+        (2 K |d|) (alpha2_scanner, above): doubling alpha1 doubles that room without raising alpha2 dt.
+        Measured (residual+cbf under the scanner, seeds 0-9, alpha2_scanner = 20 1/s;
+        docs/results/targets/README.md, session 16): F5@none +23.4 -> +3.8 % over the law, F4@none +4.6 -> +2.7 %,
+        uncertainty@realistic closest 0.51 m (0.47 m at 1 1/s).
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
         docstring): 10 1/s, the velocity loop's K; alpha2_recover = alpha2 gives one rate.
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
@@ -290,6 +299,7 @@ class CBFParams:
     alpha2: float = 4.0
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 20.0
+    alpha1_scanner: float = 2.0
     alpha2_recover: float = 10.0
     backup_horizon_s: float = 0.6
     adapt_authority: str = "scanner"
@@ -310,6 +320,7 @@ class CBFParams:
         V.number(self, "alpha2", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "neighbour_accel", lo=0.0, hi=1e3, unit="m/s^2")
         V.number(self, "alpha2_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
+        V.number(self, "alpha1_scanner", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "alpha2_recover", lo=0.0, lo_open=True, hi=1e3, unit="1/s")
         V.number(self, "backup_horizon_s", lo=0.0, hi=10.0, unit="s")
         V.number(self, "margin_scanner_m", lo=0.0, hi=100.0, unit="m")
@@ -337,8 +348,8 @@ class CBFParams:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"cbf must be a CBFParams or a dict of its fields, got {value!r}")
-        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha2_recover",
-                   "backup_horizon_s", "adapt_authority", "margin_scanner_m", "detour_after_s",
+        allowed = ["margin_m", "alpha1", "alpha2", "neighbour_accel", "alpha2_scanner", "alpha1_scanner",
+                   "alpha2_recover", "backup_horizon_s", "adapt_authority", "margin_scanner_m", "detour_after_s",
                    "detour_speed", "detour_max_s", "leader_messages", "msg_accel", "msg_accel_gain",
                    "msg_margin_max_m", "msg_model", "launch_plan_s"]
         for k in value:
@@ -362,8 +373,8 @@ class SafetyRec(NamedTuple):
     v_v: float
     f_u: float  # force limits (N; inf = none)
     f_v: float
-    k1_scan: float  # alpha1 + alpha2_scanner (1/s): k1 under the scanner
-    k0_scan: float  # alpha1 alpha2_scanner (1/s^2)
+    k1_scan: float  # alpha1_scanner + alpha2_scanner (1/s): k1 under the scanner
+    k0_scan: float  # alpha1_scanner alpha2_scanner (1/s^2)
     a1: float  # alpha1 (1/s)
     k1_rec: float  # alpha1 + alpha2_recover (1/s): k1 where psi_1 = h' + alpha1 h < 0 (ideal, acoustic)
     k0_rec: float  # alpha1 alpha2_recover (1/s^2)
@@ -386,7 +397,7 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
     return SafetyRec(float(safety_radius) + params.margin_m, params.alpha1 + params.alpha2,
                      params.alpha1 * params.alpha2, params.neighbour_accel, gains.K1, gains.K2, float(scale[0]),
                      float(scale[1]), float(sp[0]), float(sp[1]), float(fm[0]), float(fm[1]),
-                     params.alpha1 + params.alpha2_scanner, params.alpha1 * params.alpha2_scanner,
+                     params.alpha1_scanner + params.alpha2_scanner, params.alpha1_scanner * params.alpha2_scanner,
                      params.alpha1, params.alpha1 + params.alpha2_recover,
                      params.alpha1 * params.alpha2_recover, gains.K3, float(scale[2]), float(sp[2]),
                      params.backup_horizon_s, float(safety_radius),

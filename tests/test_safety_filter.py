@@ -205,6 +205,8 @@ def test_barrier_derivatives_against_finite_differences():
     ({"cbf": {"alpha1": 0.0}}, "alpha1"),
     ({"cbf": {"margin_m": -1.0}}, "margin_m"),
     ({"cbf": {"alpha2_recover": 0.0}}, "alpha2_recover"),
+    ({"cbf": {"alpha1_scanner": 0.0}}, "alpha1_scanner"),
+    ({"cbf": {"alpha2_scanner": float("nan")}}, "alpha2_scanner"),
     ({"cbf": {"backup_horizon_s": -1.0}}, "backup_horizon_s"),
     ({"cbf": {"alpha2_recover": float("nan")}}, "alpha2_recover"),
     ({"cbf": {"detour_after_s": -1.0}}, "detour_after_s"),
@@ -220,9 +222,9 @@ def test_bad_filter_options_name_the_field(opts, match):
 
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
-    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha2_recover,
-            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 10.0,
-                                                                                     0.6, 1.0, 0.2, 10.0)
+    assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha1_scanner, p.alpha2_recover,
+            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 2.0,
+                                                                                     10.0, 0.6, 1.0, 0.2, 10.0)
 
 
 @pytest.mark.parametrize("detour", [0.0, 1.0])
@@ -318,16 +320,18 @@ def test_filter_parallel_batch_equals_serial():
     assert out[0][2] > 0 and np.isfinite(out[0][1]).any()
 
 
+@pytest.mark.parametrize("field", ["alpha2_scanner", "alpha1_scanner"])
 @pytest.mark.parametrize("mode", ["ideal", "acoustic", "scanner", "scanner+acoustic"])
-def test_alpha2_scanner_acts_only_under_the_scanner(mode):
-    """``alpha2_scanner`` replaces alpha2 in the scanner modes only: under ideal and acoustic sensing another
-    value changes nothing, bit for bit; under the scanner it changes the filtered commands (the filter acts)."""
+def test_scanner_rates_act_only_under_the_scanner(mode, field):
+    """``alpha2_scanner`` and ``alpha1_scanner`` replace alpha2 and alpha1 in the scanner modes' rows only:
+    under ideal and acoustic sensing another value changes nothing, bit for bit; under the scanner it changes
+    the filtered commands (the filter acts)."""
     from auvform_env.batch import FormationBatch
 
     runs = []
-    for a2s in (10.0, 3.0):
+    for rate in (10.0, 3.0) if field == "alpha2_scanner" else (2.0, 0.5):
         b = FormationBatch(EnvConfig(scenario="F2-five", limits="realistic", safety_filter="cbf", sensing=mode,
-                                     cbf={"alpha2_scanner": a2s}, lost_bound=1e3), 2)  # fmt: skip
+                                     cbf={field: rate}, lost_bound=1e3), 2)  # fmt: skip
         b.reset(seed=3)
         rng = np.random.default_rng(0)
         a = np.zeros((2, 5, 3))
