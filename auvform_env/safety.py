@@ -29,7 +29,7 @@ neighbour block is current (ideal and acoustic sensing); the rest, and every a_j
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 
 Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead,
-and the rows' alpha1 is ``alpha1_scanner`` (2 1/s; alpha1 until session 16).
+and the rows' alpha1 is ``alpha1_scanner`` (1 1/s, as alpha1; see :class:`CBFParams` for 2 1/s).
 There the neighbour block is refreshed once per scan (5 Hz: the tracks of
 :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan can reveal at once what went
 unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4 s late as a closing speed of
@@ -265,13 +265,15 @@ class CBFParams:
         filter acts once per period dt, and psi_1[k+1] >= (1 - alpha2 dt) psi_1[k] keeps psi_1 >= 0 only for
         alpha2 dt <= 1 (1.6 at 80 1/s). 20 1/s keeps alpha2 dt = 0.4.
     alpha1_scanner (1/s): alpha1 in the second-order rows under the scanner, k1 = alpha1_scanner +
-        alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h: 2 1/s
-        (session 16; alpha1 before). The trigger of the backup's check (a vehicle "closing": h' + alpha1 h < 0)
-        keeps alpha1, the more cautious of the two. A command's jump crosses a row by more than about k0 h /
-        (2 K |d|) (alpha2_scanner, above): doubling alpha1 doubles that room without raising alpha2 dt.
-        Measured (residual+cbf under the scanner, seeds 0-9, alpha2_scanner = 20 1/s;
-        docs/results/targets/README.md, session 16): F5@none +23.4 -> +3.8 % over the law, F4@none +4.6 -> +2.7 %,
-        uncertainty@realistic closest 0.51 m (0.47 m at 1 1/s).
+        alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h: 1 1/s, as
+        alpha1 (the same floats, bit for bit). The trigger of the backup's check (a vehicle "closing":
+        h' + alpha1 h < 0) keeps alpha1 whatever this is. A command's jump crosses a row by more than about
+        k0 h / (2 K |d|) (alpha2_scanner, above), so 2 1/s doubles that room without raising alpha2 dt. Measured
+        at 2 1/s (alpha2_scanner = 20 1/s, seeds 0-9, docs/results/targets/README.md, session 16):
+        `residual+cbf` under the scanner meets 29 of 30 target cells (27 at 1 1/s; F5@none +23.4 -> +3.8 % over
+        the law), but under scanner+acoustic it collides in 4 of 10 seeds of disturbance@realistic (0 at
+        1 1/s): the 2.5 kN push, which the filter does not model, is let in faster than the vehicles can brake.
+        So the default stays at 1 1/s.
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
         docstring): 10 1/s, the velocity loop's K; alpha2_recover = alpha2 gives one rate.
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
@@ -299,7 +301,7 @@ class CBFParams:
     alpha2: float = 4.0
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 20.0
-    alpha1_scanner: float = 2.0
+    alpha1_scanner: float = 1.0
     alpha2_recover: float = 10.0
     backup_horizon_s: float = 0.6
     adapt_authority: str = "scanner"

@@ -223,7 +223,7 @@ def test_bad_filter_options_name_the_field(opts, match):
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
     assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha1_scanner, p.alpha2_recover,
-            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 2.0,
+            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 1.0,
                                                                                      10.0, 0.6, 1.0, 0.2, 10.0)
 
 
