@@ -29,7 +29,8 @@ neighbour block is current (ideal and acoustic sensing); the rest, and every a_j
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 
 Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead,
-and the rows' alpha1 is ``alpha1_scanner`` (1 1/s, as alpha1; see :class:`CBFParams` for 2 1/s).
+and the rows' alpha1 between followers is ``alpha1_scanner`` (2 1/s; the leader's row keeps alpha1, see
+:class:`CBFParams`).
 There the neighbour block is refreshed once per scan (5 Hz: the tracks of
 :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan can reveal at once what went
 unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4 s late as a closing speed of
@@ -264,16 +265,19 @@ class CBFParams:
         closest 0.47 m; at 40 1/s +4.0 / +3.9 %, closest 0.38 m; at 80 1/s uncertainty@realistic collides: the
         filter acts once per period dt, and psi_1[k+1] >= (1 - alpha2 dt) psi_1[k] keeps psi_1 >= 0 only for
         alpha2 dt <= 1 (1.6 at 80 1/s). 20 1/s keeps alpha2 dt = 0.4.
-    alpha1_scanner (1/s): alpha1 in the second-order rows under the scanner, k1 = alpha1_scanner +
-        alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h: 1 1/s, as
-        alpha1 (the same floats, bit for bit). The trigger of the backup's check (a vehicle "closing":
-        h' + alpha1 h < 0) keeps alpha1 whatever this is. A command's jump crosses a row by more than about
-        k0 h / (2 K |d|) (alpha2_scanner, above), so 2 1/s doubles that room without raising alpha2 dt. Measured
-        at 2 1/s (alpha2_scanner = 20 1/s, seeds 0-9, docs/results/targets/README.md, session 16):
-        `residual+cbf` under the scanner meets 29 of 30 target cells (27 at 1 1/s; F5@none +23.4 -> +3.8 % over
-        the law), but under scanner+acoustic it collides in 4 of 10 seeds of disturbance@realistic (0 at
-        1 1/s): the 2.5 kN push, which the filter does not model, is let in faster than the vehicles can brake.
-        So the default stays at 1 1/s.
+    alpha1_scanner (1/s): alpha1 in the second-order rows between followers under the scanner, k1 =
+        alpha1_scanner + alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h:
+        2 1/s (session 17). The leader's row keeps alpha1 (k1 = alpha1 + alpha2_scanner): both followers of a
+        pair run the filter and each brakes for the other, whereas the leader flies its path and does not yield,
+        so against it the follower alone must absorb the approach. The trigger of the backup's check (a vehicle
+        "closing": h' + alpha1 h < 0) keeps alpha1 whatever this is. A command's jump crosses a row by more than
+        about k0 h / (2 K |d|) (alpha2_scanner, above), so 2 1/s doubles that room without raising alpha2 dt.
+        Measured (residual+cbf, seeds 0-9, docs/results/targets/README.md, sessions 16-17): at 1 1/s in every
+        row (session 16's default) F5 stays +23.4 / +19.5 % over the law under the scanner (none / realistic
+        limits); at 2 1/s in every row it is +3.8 / +4.1 %, but under scanner+acoustic the leader, braked to
+        rest by the disturbance window and accelerating again to 3.6 m/s, runs into a follower in 4 of 10 seeds
+        of disturbance@realistic (0 at 1 1/s); at 2 1/s between followers only, F5 is +3.1 / +2.1 % (scanner)
+        and +2.7 / -0.9 % (scanner+acoustic), and that cell keeps 0.69 m.
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
         docstring): 10 1/s, the velocity loop's K; alpha2_recover = alpha2 gives one rate.
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup
@@ -301,7 +305,7 @@ class CBFParams:
     alpha2: float = 4.0
     neighbour_accel: float = 0.3
     alpha2_scanner: float = 20.0
-    alpha1_scanner: float = 1.0
+    alpha1_scanner: float = 2.0
     alpha2_recover: float = 10.0
     backup_horizon_s: float = 0.6
     adapt_authority: str = "scanner"
@@ -392,6 +396,8 @@ class SafetyRec(NamedTuple):
     msg_acc: float  # msg_accel (m/s^2): the dead-reckoned leader's margin 0.5 a tau^2, a at least this ...
     msg_gain: float  # ... and at least msg_accel_gain times the acceleration the last message revealed ...
     msg_dmax: float  # ... up to msg_margin_max_m (m)
+    k1_scan_l: float  # alpha1 + alpha2_scanner (1/s): k1 of the leader's row under the scanner
+    k0_scan_l: float  # alpha1 alpha2_scanner (1/s^2)
 
 
 def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) -> SafetyRec:
@@ -405,7 +411,8 @@ def safety_rec(params: CBFParams, safety_radius: float, gains, scale, limits) ->
                      params.backup_horizon_s, float(safety_radius),
                      float(safety_radius) + params.margin_scanner_m, params.detour_after_s,
                      params.detour_speed, params.detour_max_s, params.msg_accel,
-                     params.msg_accel_gain, params.msg_margin_max_m)  # fmt: skip
+                     params.msg_accel_gain, params.msg_margin_max_m, params.alpha1 + params.alpha2_scanner,
+                     params.alpha1 * params.alpha2_scanner)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------- the 2-D QP
@@ -962,6 +969,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
     s_msg, s_msg_t, s_msg_a = st.msg, st.msg_t, st.msg_a
     k1, k0 = (rec.k1, rec.k0) if estimate else (rec.k1_scan, rec.k0_scan)  # the scanner's rates (docstring)
     k1r, k0r = (rec.k1_rec, rec.k0_rec) if estimate else (rec.k1_scan, rec.k0_scan)
+    # under the scanner the leader's row keeps alpha1: it does not yield (CBFParams.alpha1_scanner)
+    k1l, k0l = (k1, k0) if estimate else (rec.k1_scan_l, rec.k0_scan_l)
+    k1rl, k0rl = (k1r, k0r) if estimate else (rec.k1_scan_l, rec.k0_scan_l)
     dist = rec.dist if estimate else rec.dist_scan  # the scanner's margin (docstring)
     for c in prange(n_chunks):
         A = np.empty((K + 4, 2))
@@ -1002,7 +1012,11 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                         continue  # the plan's row below stands for the scanned leader
                     if estimate and vid == 0:
                         ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
-                    a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
+                    if vid == 0:
+                        a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1l, k0l, k1rl,
+                                                         k0rl)  # fmt: skip
+                    else:
+                        a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
                     m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
                     closing, violated = closing or cl, violated or vi
                 m, cl, vi, q_plan, plan_closing = _leader_row(

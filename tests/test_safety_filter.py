@@ -223,7 +223,7 @@ def test_bad_filter_options_name_the_field(opts, match):
 def test_cbf_params_defaults_are_documented_values():
     p = CBFParams()
     assert (p.margin_m, p.alpha1, p.alpha2, p.neighbour_accel, p.alpha2_scanner, p.alpha1_scanner, p.alpha2_recover,
-            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 1.0,
+            p.backup_horizon_s, p.detour_after_s, p.detour_speed, p.detour_max_s) == (0.3, 1.0, 4.0, 0.3, 20.0, 2.0,
                                                                                      10.0, 0.6, 1.0, 0.2, 10.0)
 
 
@@ -516,3 +516,44 @@ def test_authority_estimate_stays_nominal_on_the_nominal_plant_and_drops_under_h
 def test_bad_adapt_authority_names_the_field():
     with pytest.raises(ValueError, match="adapt_authority"):
         EnvConfig(safety_filter="cbf", cbf={"adapt_authority": "sometimes"})
+
+
+def _scanner_row_command(alpha1_scanner, toward_leader):
+    """One filter call at the scanner's rates (``estimate`` False) on follower 1 driving at 3 m/s toward a
+    vehicle at rest 2 m ahead, already closing at 0.2 m/s: the leader, or follower 2 with the leader 30 m away.
+    Returns follower 1's filtered surge command."""
+    from auvform_env.batch import FormationBatch
+    from auvform_env.safety import filter_commands
+
+    f1 = get_scenario("F1")
+    n = 1 if toward_leader else 2
+    sc = f1.with_options(slots=f1.slots[:n], followers0=((-2.0, 0.0, 0.0, 0.0, 0.0, 0.0),) * n,
+                         leader0=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))  # fmt: skip
+    b = FormationBatch(EnvConfig(scenario=sc, limits="none", safety_filter="cbf",
+                                 cbf={"alpha1_scanner": alpha1_scanner, "neighbour_accel": 0.0,
+                                      "backup_horizon_s": 0.0}), 1)  # fmt: skip
+    b.reset(seed=0)
+    b.y[0, :6] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0) if toward_leader else (0.0, 30.0, 0.0, 0.0, 0.0, 0.0)
+    b.y[0, 6:12] = (-2.0, 0.0, 0.0, 0.2, 0.0, 0.0)
+    if not toward_leader:
+        b.y[0, 12:18] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    b._observe(b._all, True)
+    b.filter_memory.t[:] = -np.inf
+    u = np.zeros((1, n, 3))
+    u[0, 0] = (3.0, 0.0, 0.0)
+    filter_commands(u, b.y, b.t, b.perceived.obs, b.perceived.nb_id, b.filter_memory, False, 0.02, b.safety,
+                    b.plant, b.filter_active, b.filter_correction, b.filter_infeasible)  # fmt: skip
+    return float(u[0, 0, 0])
+
+
+def test_alpha1_scanner_leaves_the_leader_row_alone():
+    """Under the scanner ``alpha1_scanner`` is the rate of the rows between followers, which both run the
+    filter; the leader's row keeps alpha1, since the leader flies its path and does not yield: against it the
+    same approach gets the same room whatever alpha1_scanner is, bit for bit, against another follower a larger
+    alpha1_scanner allows a faster approach (here the 3 m/s command unchanged). At 1 1/s both rows are the
+    same row."""
+    lead = [_scanner_row_command(a, True) for a in (1.0, 2.0)]
+    other = [_scanner_row_command(a, False) for a in (1.0, 2.0)]
+    assert lead[0] == lead[1] < 3.0
+    assert other[0] == lead[0]
+    assert other[0] < other[1]
