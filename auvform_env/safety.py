@@ -994,6 +994,9 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 m, violated, closing = 0, False, False
                 if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:  # also under the plan, for after it
                     _new_message(msg, msg_sent, sh_y, sh_sent, use_sh, s_msg, s_msg_t, s_msg_a, b, j)
+                # a follower whose authority is estimated low brakes slower than the rate between followers
+                # presumes: all its rows keep alpha1 (CBFParams.alpha1_scanner)
+                low = adapt and s_theta[b, j] < AUTH_DETECT
                 planned = False
                 if use_plan:  # under acoustic sensing, until a message from after the start (docstring)
                     planned = steps[b] < plan_use or (use_msg and not s_msg_t[b, j] > 0.0 and steps[b] < 2 * plan_use)
@@ -1012,7 +1015,7 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                         continue  # the plan's row below stands for the scanned leader
                     if estimate and vid == 0:
                         ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
-                    if vid == 0:
+                    if vid == 0 or low:
                         a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1l, k0l, k1rl,
                                                          k0rl)  # fmt: skip
                     else:
