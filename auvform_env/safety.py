@@ -29,8 +29,8 @@ neighbour block is current (ideal and acoustic sensing); the rest, and every a_j
 the scanner, enters through the bound a_nb (``neighbour_accel``, d.a_j >= -|d| a_nb).
 
 Under the scanner alpha2 is ``alpha2_scanner`` (20 1/s; 10 until session 16, see :class:`CBFParams`) instead,
-and the rows' alpha1 between followers is ``alpha1_scanner`` (2 1/s; the leader's row keeps alpha1, see
-:class:`CBFParams`).
+and the rows' alpha1 between followers is ``alpha1_scanner`` (2 1/s; the leader's row, and every row of a
+follower whose authority is estimated low, keep alpha1, see :class:`CBFParams`).
 There the neighbour block is refreshed once per scan (5 Hz: the tracks of
 :func:`auvform_env.perceive.track_update`, predicted between scans), and a scan can reveal at once what went
 unseen over the last period, e.g. the leader's 3.5 -> 1.2 m/s brake, seen 0.2-0.4 s late as a closing speed of
@@ -265,19 +265,22 @@ class CBFParams:
         closest 0.47 m; at 40 1/s +4.0 / +3.9 %, closest 0.38 m; at 80 1/s uncertainty@realistic collides: the
         filter acts once per period dt, and psi_1[k+1] >= (1 - alpha2 dt) psi_1[k] keeps psi_1 >= 0 only for
         alpha2 dt <= 1 (1.6 at 80 1/s). 20 1/s keeps alpha2 dt = 0.4.
-    alpha1_scanner (1/s): alpha1 in the second-order rows between followers under the scanner, k1 =
-        alpha1_scanner + alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h:
-        2 1/s (session 17). The leader's row keeps alpha1 (k1 = alpha1 + alpha2_scanner): both followers of a
-        pair run the filter and each brakes for the other, whereas the leader flies its path and does not yield,
-        so against it the follower alone must absorb the approach. The trigger of the backup's check (a vehicle
-        "closing": h' + alpha1 h < 0) keeps alpha1 whatever this is. A command's jump crosses a row by more than
-        about k0 h / (2 K |d|) (alpha2_scanner, above), so 2 1/s doubles that room without raising alpha2 dt.
-        Measured (residual+cbf, seeds 0-9, docs/results/targets/README.md, sessions 16-17): at 1 1/s in every
+    alpha1_scanner (1/s): alpha1 in the second-order rows between followers under the scanner, k1 = alpha1_scanner +
+        alpha2_scanner and k0 = alpha1_scanner alpha2_scanner, i.e. psi_1 = h' + alpha1_scanner h: 2 1/s (session
+        17). The leader's row keeps alpha1 (k1 = alpha1 + alpha2_scanner): both followers of a pair run the filter
+        and each brakes for the other, whereas the leader flies its path and does not yield, so against it the
+        follower alone must absorb the approach. A follower whose acceleration authority is estimated low (below
+        AUTH_DETECT, "Backup" in the module docstring: on uncertainty@realistic inside the heavier masses' window)
+        keeps alpha1 in every row: it brakes slower than the faster rate presumes. The trigger of the backup's check
+        (a vehicle "closing": h' + alpha1 h < 0) keeps alpha1 whatever this is. A command's jump crosses a row by
+        more than about k0 h / (2 K |d|) (alpha2_scanner, above), so 2 1/s doubles that room without raising alpha2
+        dt. Measured (residual+cbf, seeds 0-9, docs/results/targets/README.md, sessions 16-17): at 1 1/s in every
         row (session 16's default) F5 stays +23.4 / +19.5 % over the law under the scanner (none / realistic
-        limits); at 2 1/s in every row it is +3.8 / +4.1 %, but under scanner+acoustic the leader, braked to
-        rest by the disturbance window and accelerating again to 3.6 m/s, runs into a follower in 4 of 10 seeds
-        of disturbance@realistic (0 at 1 1/s); at 2 1/s between followers only, F5 is +3.1 / +2.1 % (scanner)
-        and +2.7 / -0.9 % (scanner+acoustic), and that cell keeps 0.69 m.
+        limits); at 2 1/s in every row it is +3.8 / +4.1 %, but under scanner+acoustic the leader, braked to rest by
+        the disturbance window and accelerating again to 3.6 m/s, runs into a follower in 4 of 10 seeds of
+        disturbance@realistic (0 at 1 1/s); at 2 1/s between followers only, F5 is +3.1 / +2.1 % (scanner) and +2.7
+        / -0.9 % (scanner+acoustic), and that cell keeps 0.69 m; the filtered law under the scanner keeps 0
+        collisions in its 300 episodes (without the low-authority rule: 2 of 10 seeds of uncertainty@realistic).
     alpha2_recover (1/s): the rate under ideal and acoustic sensing once psi_1 = h' + alpha1 h < 0 (module
         docstring): 10 1/s, the velocity loop's K; alpha2_recover = alpha2 gives one rate.
     backup_horizon_s (s): how far the filter predicts the clearance its command keeps, and searches the backup

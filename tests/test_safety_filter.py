@@ -518,12 +518,14 @@ def test_bad_adapt_authority_names_the_field():
         EnvConfig(safety_filter="cbf", cbf={"adapt_authority": "sometimes"})
 
 
-def _scanner_row_command(alpha1_scanner, toward_leader):
+def _scanner_row_command(alpha1_scanner, toward_leader, theta=None):
     """One filter call at the scanner's rates (``estimate`` False) on follower 1 driving at 3 m/s toward a
     vehicle at rest 2 m ahead, already closing at 0.2 m/s: the leader, or follower 2 with the leader 30 m away.
-    Returns follower 1's filtered surge command."""
+    ``theta``: follower 1's acceleration authority estimate, held (the authority tracking on). Returns follower
+    1's filtered surge command."""
     from auvform_env.batch import FormationBatch
     from auvform_env.safety import filter_commands
+    from auvform_env.world import N_AUX
 
     f1 = get_scenario("F1")
     n = 1 if toward_leader else 2
@@ -541,8 +543,13 @@ def _scanner_row_command(alpha1_scanner, toward_leader):
     b.filter_memory.t[:] = -np.inf
     u = np.zeros((1, n, 3))
     u[0, 0] = (3.0, 0.0, 0.0)
+    adapt = theta is not None
+    if adapt:
+        b.filter_memory.theta[0, 0] = theta
+        b.filter_memory.own_t[:] = -np.inf  # no response of a period ago: the estimate is held
     filter_commands(u, b.y, b.t, b.perceived.obs, b.perceived.nb_id, b.filter_memory, False, 0.02, b.safety,
-                    b.plant, b.filter_active, b.filter_correction, b.filter_infeasible)  # fmt: skip
+                    b.plant, b.filter_active, b.filter_correction, b.filter_infeasible, adapt,
+                    np.zeros((1, n + 1, N_AUX)))  # fmt: skip
     return float(u[0, 0, 0])
 
 
@@ -557,3 +564,15 @@ def test_alpha1_scanner_leaves_the_leader_row_alone():
     assert lead[0] == lead[1] < 3.0
     assert other[0] == lead[0]
     assert other[0] < other[1]
+
+
+def test_a_low_authority_follower_keeps_alpha1_in_every_row():
+    """A follower whose acceleration authority is estimated below AUTH_DETECT brakes slower than the rate
+    between followers presumes, so under the scanner every row of it keeps alpha1: against another follower
+    alpha1_scanner then changes nothing (bit for bit); at the nominal estimate (0.9) it does."""
+    from auvform_env.safety import AUTH_DETECT
+
+    low = [_scanner_row_command(a, False, theta=0.5 * AUTH_DETECT) for a in (1.0, 2.0)]
+    nominal = [_scanner_row_command(a, False, theta=0.9) for a in (1.0, 2.0)]
+    assert low[0] == low[1] < 3.0
+    assert nominal[0] == low[0] < nominal[1]
