@@ -953,6 +953,35 @@ def _correct(u_in, b, j, x, y_, phi, u, v, r, n0, n1, violated, closing, q_plan,
     corr[b, j] = math.sqrt(du * du + dv * dv)
 
 
+@jitable
+def _neighbour_rows(A, bb, nbr, rid, ob, ids, K, planned, estimate, s_vel, s_t, b, j, u, v, r, cr, sr, tb, dt, dist,
+                    rec, lead, others, n0, n1):  # fmt: skip
+    """The rows of the vehicles in follower j's neighbour block ob (ids: their vehicle ids), the leader's at the
+    rates ``lead``, the others' at ``others`` ((k1, k0, k1r, k0r) each); the leader is left out while ``planned``
+    (the plan's row stands for it). Returns (rows, some vehicle closes faster than the velocity-level condition
+    allows, the nominal command violates some row)."""
+    m, closing, violated = 0, False, False
+    for k in range(K):
+        q = NB0 + NBW * k
+        if ob[q + 5] == 0.0:
+            continue
+        dx, dy, wu, wv = ob[q], ob[q + 1], ob[q + 2], ob[q + 3]
+        # the leader's acceleration (follower frame), from its velocity a period ago; not the other
+        # followers': they filter too, and estimating each other's filtered motion closes a one-step
+        # loop between neighbours that oscillates (measured on F2-2: corrections of 2-4 m/s)
+        ax = ay = 0.0
+        vid = ids[k]
+        if planned and vid == 0:
+            continue  # the plan's row below stands for the scanned leader
+        if estimate and vid == 0:
+            ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
+        k1, k0, k1r, k0r = lead if vid == 0 else others
+        a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
+        m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
+        closing, violated = closing or cl, violated or vi
+    return m, closing, violated
+
+
 def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant, active, corr, infeasible, msg,
             msg_sent, msg_age, have_msg, use_msg, sh_y, sh_sent, use_sh, plan, steps, plan_use, use_plan,
             n_chunks):  # fmt: skip
@@ -993,8 +1022,6 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                     _track_authority(s_own, s_own_t, s_theta, b, j, u, v, r, aux, tb, dt, plant)
                 dphi = phi - s_phi[b, j]
                 cr, sr = math.cos(dphi), math.sin(dphi)
-                # closing: some vehicle closes faster than the velocity-level condition allows
-                m, violated, closing = 0, False, False
                 if use_msg and have_msg[b, j] and msg_sent[b, j] != s_msg_t[b, j]:  # also under the plan, for after it
                     _new_message(msg, msg_sent, sh_y, sh_sent, use_sh, s_msg, s_msg_t, s_msg_a, b, j)
                 # a follower whose authority is estimated low brakes slower than the rate between followers
@@ -1003,28 +1030,11 @@ def _filter(u_in, y, t, nb_obs, nb_id, st, estimate, adapt, aux, dt, rec, plant,
                 planned = False
                 if use_plan:  # under acoustic sensing, until a message from after the start (docstring)
                     planned = steps[b] < plan_use or (use_msg and not s_msg_t[b, j] > 0.0 and steps[b] < 2 * plan_use)
-                ob = nb_obs[b, j]
-                for k in range(K):
-                    q = NB0 + NBW * k
-                    if ob[q + 5] == 0.0:
-                        continue
-                    dx, dy, wu, wv = ob[q], ob[q + 1], ob[q + 2], ob[q + 3]
-                    # the leader's acceleration (follower frame), from its velocity a period ago; not the other
-                    # followers': they filter too, and estimating each other's filtered motion closes a one-step
-                    # loop between neighbours that oscillates (measured on F2-2: corrections of 2-4 m/s)
-                    ax = ay = 0.0
-                    vid = nb_id[b, j, k]
-                    if planned and vid == 0:
-                        continue  # the plan's row below stands for the scanned leader
-                    if estimate and vid == 0:
-                        ax, ay = _leader_accel(s_vel, s_t, b, j, vid, wu + u, wv + v, cr, sr, tb, dt)
-                    if vid == 0 or low:
-                        a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1l, k0l, k1rl,
-                                                         k0rl)  # fmt: skip
-                    else:
-                        a0, a1, rhs, psi1 = _barrier_row(dx, dy, wu, wv, ax, ay, u, v, r, dist, rec, k1, k0, k1r, k0r)
-                    m, cl, vi = _add_row(A, bb, nbr, rid, m, a0, a1, rhs, psi1, dx, dy, wu, wv, ax, ay, vid, n0, n1)
-                    closing, violated = closing or cl, violated or vi
+                # the leader's row keeps alpha1, and every row of a low-authority follower (docstring)
+                kf = (k1l, k0l, k1rl, k0rl) if low else (k1, k0, k1r, k0r)
+                m, closing, violated = _neighbour_rows(A, bb, nbr, rid, nb_obs[b, j], nb_id[b, j], K, planned,
+                                                       estimate, s_vel, s_t, b, j, u, v, r, cr, sr, tb, dt, dist,
+                                                       rec, (k1l, k0l, k1rl, k0rl), kf, n0, n1)  # fmt: skip
                 m, cl, vi, q_plan, plan_closing = _leader_row(
                     A, bb, nbr, rid, m, planned, plan, steps[b], use_msg, have_msg, msg, msg_sent, msg_age, s_msg_a,
                     use_sh, sh_y, sh_sent, b, j, y[b, o], y[b, o + 1], phi, u, v, r, dist, rec, k1, k0, k1r, k0r, n0,
