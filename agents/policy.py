@@ -558,9 +558,9 @@ class NumpyPolicy:
         self.estimated = True
         if not self.residual:
             from auvform_env.params import Gains
-            from baselines.estimators import LeaderEstimator
+            from baselines.brains import leader_estimator
 
-            self._estimator = LeaderEstimator(config.control_dt, Gains().a, config.sensing.scanner_on)
+            self._estimator = leader_estimator(config, Gains().a)
 
     def estimating(self, config) -> NumpyPolicy:
         """Run this policy, trained under ideal sensing, in ``config``'s env under another sensing, on the

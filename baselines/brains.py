@@ -16,8 +16,24 @@ from auvform_env.formation import leader_feedforward
 from auvform_env.observe import OBS_DIM as OBS_DIM_V1
 from auvform_env.params import Gains, VehicleParams
 
-from .estimators import LeaderEstimator
+from .estimators import STALE_MARGIN_S, LeaderEstimator
 from .lyapunov import LAW_PAPER, follower_law, law_code
+
+
+def stale_age(sensing) -> float | None:
+    """Under ``"acoustic"`` alone, the age (s) past which a held message is stale (a broadcast was lost): the
+    longest a received one is held, msg_period + packet time + latency, plus STALE_MARGIN_S for the propagation
+    (:mod:`baselines.estimators`, 5). None under every other mode: the scanner sees the leader itself."""
+    if not sensing.acoustic_on or sensing.scanner_on:
+        return None
+    ac = sensing.acoustic
+    return float(ac.msg_period_s + ac.packet_s + ac.latency_s + STALE_MARGIN_S)
+
+
+def leader_estimator(config: EnvConfig, a: float) -> LeaderEstimator:
+    """The estimator every observation-driven controller uses under ``config``'s sensing (P-C distance a)."""
+    sn = config.sensing
+    return LeaderEstimator(config.control_dt, a, sn.scanner_on, stale_after=stale_age(sn))
 
 
 class LyapunovFollower:
@@ -58,7 +74,7 @@ class LyapunovFollower:
         mode = self.config.sensing.mode
         self._estimator = None
         if mode != "ideal" and self.layout.version == 2:
-            self._estimator = LeaderEstimator(self.config.control_dt, self.gains.a, self.config.sensing.scanner_on)
+            self._estimator = leader_estimator(self.config, self.gains.a)
         self._offset = None
 
     def reset(self, seed=None):

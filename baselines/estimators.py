@@ -76,6 +76,26 @@ for dead reckoning and for the law's feed-forward is the message's (constant-vel
 observation layout 1 there are no ages or validity flags: :class:`baselines.brains.LyapunovFollower` then
 uses the observation as it is and this module is not involved.
 
+5. A stale message under ``"acoustic"`` alone (:meth:`LeaderEstimator._carry_on`). A lost broadcast leaves a
+   follower with a message one period older than it should be; at the start of an episode that message shows the
+   leader at rest at its start pose while it is already running its start transient, and the follower waits
+   there until it passes the 20 m loss bound (5 of the 8 cells of the acoustic target table missed in session 17
+   were this). Its neighbours are exact under this mode, and they did receive the message it lost. So once the
+   held message is older than ``stale_after`` (the longest age a received broadcast reaches before the next one
+   arrives: msg_period + packet time + latency, plus STALE_MARGIN_S for the propagation), and while any
+   neighbour is in view, the leader is carried on from its pose dead-reckoned to age ``stale_after`` with the
+   mean earth-frame velocity of the neighbours in view, V_nb = mean_k (v_k_rel + (u_i, v_i)) (entries 21-22 + 6k
+   are a neighbour's velocity minus the follower's, in the follower frame; the follower's own is its body
+   twist, current neglected), integrated in the private frame:
+
+       p_L(now) = p_L(tau = stale_after) + R(-phi_i) D,   D' = R(phi_i) V_nb,   D = 0 at each new message
+
+   and the feed-forward twist is V_nb in the estimated leader frame (u, v) with the message's r; the heading is
+   the message's, dead-reckoned over the whole age. The formation moves with its leader, so the neighbours'
+   mean velocity is the leader's in steady flight and a lagged copy of it in a transient, against a message
+   twist that can be seconds out of date (or zero). A row without a neighbour in view, or with a current message,
+   is estimated exactly as without this rule.
+
 Calls: one per control step (the private clock and own pose advance by control_dt per call), rows in a
 fixed order; the state is per row.
 """
@@ -88,9 +108,10 @@ from typing import NamedTuple
 import numpy as np
 
 from auvform_env.dynamics import twist_arc, wrap_angle  # twist_arc: the one copy (the CBF filter's too)
-from auvform_env.perceive import growing_gains  # noqa: F401 - the one copy; re-exported here
+from auvform_env.perceive import NB0, NBW, growing_gains  # growing_gains: the one copy; re-exported here
 
 KAPPA_MIN_JUMP = 0.02  # rad: smallest held-heading jump used to identify kappa (float32 rounding -> ~1e-5 error)
+STALE_MARGIN_S = 0.5  # s: beyond the longest age of a received broadcast before a stale one is carried on (5.)
 
 
 # ---------------------------------------------------------------------------------------------- pure functions
@@ -113,6 +134,22 @@ def error_from_leader(px, py, psi, phi_d, rho_d, a):
     sin beta) - (a, 0) with beta = phi_d + psi, e_phi = psi (wrapped; the leader heading is phi_i^d, Eq. 19)."""
     beta = phi_d + psi
     return px + rho_d * np.cos(beta) - a, py + rho_d * np.sin(beta), wrap_angle(psi)
+
+
+def neighbour_velocity(obs):
+    """The mean earth-frame velocity (vx, vy) of the neighbours in view, in the follower frame, and their count
+    (M,), from layout 2's neighbour block: each neighbour's velocity relative to the follower (entries 21-22 +
+    6k, mask 24 + 6k) plus the follower's own body twist (entries 5-6) (module docstring, 5). (0, 0) where the
+    count is 0."""
+    M = obs.shape[0]
+    K = (obs.shape[1] - NB0) // NBW
+    nb = obs[:, NB0 : NB0 + NBW * K].reshape(M, K, NBW)
+    seen = nb[:, :, NBW - 1] > 0.5
+    n = seen.sum(axis=1)
+    w = seen / np.maximum(n, 1)[:, None]
+    vx = np.where(n > 0, (w * nb[:, :, 2]).sum(axis=1) + obs[:, 5], 0.0)
+    vy = np.where(n > 0, (w * nb[:, :, 3]).sum(axis=1) + obs[:, 6], 0.0)
+    return vx, vy, n
 
 
 def slot_update(phi_d, phi_d_rate, kappa, dphi, r_hat, r_obs):
@@ -299,12 +336,16 @@ class LeaderEstimator:
     distance (Gains.a). ``message_twist``: when a message's velocities are valid, dead-reckon and feed forward
     with them (default); False keeps the filter's twist under "scanner+acoustic" (measured with the three-input
     law, realistic limits, seeds 0-2: steady RMS 0.16 against 0.15 m on F1, 0.30 against 0.33 m on F4: the
-    1-3 s old message loses to 5 Hz scans on F4's sharper turns, wins on F1). Rows are re-initialised by
-    :meth:`reset` and when M changes.
+    1-3 s old message loses to 5 Hz scans on F4's sharper turns, wins on F1). ``stale_after`` (s, without the
+    scanner only): the age beyond which a held message is carried on with the neighbours' velocity (module
+    docstring, 5); None never does. Rows are re-initialised by :meth:`reset` and when M changes.
     """
 
     def __init__(self, control_dt: float, a: float, scanner: bool, gains: FilterGains | None = None,
-                 message_twist: bool = True):  # fmt: skip
+                 message_twist: bool = True, stale_after: float | None = None):  # fmt: skip
+        if stale_after is not None and not (isinstance(stale_after, (int, float)) and stale_after > 0):
+            raise ValueError(f"stale_after must be None or a number of seconds > 0, got {stale_after!r}")
+        self.stale_after = None if stale_after is None else float(stale_after)
         self.message_twist = bool(message_twist)
         self.dt = float(control_dt)
         self.a = float(a)
@@ -326,6 +367,8 @@ class LeaderEstimator:
         self.prev_phi_d = np.zeros(M)
         self.kappa = np.zeros(M)
         self.filter = ScanFilter(M, self.gains) if self.scanner else None
+        self.carry = np.zeros((M, 2))  # D of module docstring 5: the neighbours' displacement (private frame)
+        self.carry_sent = np.full(M, np.nan)  # send time (private clock) of the message D belongs to
 
     def __call__(self, obs) -> Estimate:
         """Estimate for observations (M, >= 19) of layout 2 (float64)."""
@@ -383,13 +426,40 @@ class LeaderEstimator:
         else:
             psi_p = psi
             u, v, r = obs[:, 8], obs[:, 9], r_obs
+        px0, py0 = px, py
         px, py, psi_n = dead_reckon(px, py, psi_p, u, v, r, tau)
+        if self.stale_after is not None and not self.scanner:
+            px, py, u, v = self._carry_on(obs, ok, tau, px0, py0, psi_p, psi_n, u, v, r, px, py)
         phi_d, rate = slot_update(phi_d, rate, self.kappa, wrap_angle(psi_n - psi), r, r_obs)
         ex, ey, ephi = error_from_leader(px, py, psi_n, phi_d, rho_d, a)
         psi_n = wrap_angle(psi_n)
         return Estimate(ex, ey, ephi, psi_n, phi_d, u, v, r, rate, rho_d, ~ok)
 
+    def _carry_on(self, obs, ok, tau, px0, py0, psi0, psi_n, u, v, r, px, py):
+        """Module docstring, 5: rows holding a message older than ``stale_after`` with a neighbour in view get the
+        leader position dead-reckoned (from the held p_L = (px0, py0), heading psi0, twist (u, v, r)) to age
+        ``stale_after`` plus the neighbours' displacement since, and the neighbours' velocity as the leader's
+        (u, v) in its frame (heading psi_n); every other row keeps (px, py, u, v)."""
+        T, dt = self.stale_after, self.dt
+        sent = self.t - tau
+        self.carry[~(np.abs(sent - self.carry_sent) < 0.5 * dt)] = 0.0  # a new message (or the first)
+        self.carry_sent = sent
+        vx, vy, n = neighbour_velocity(obs)
+        use = ok & (tau > T) & (n > 0)
+        if not use.any():
+            return px, py, u, v
+        ci, si = np.cos(self.own[:, 2]), np.sin(self.own[:, 2])
+        # the velocity held over the last period, or over the part of it past the stale age
+        w = np.where(use, np.minimum(dt, tau - T), 0.0)[:, None]
+        self.carry += w * np.stack([ci * vx - si * vy, si * vx + ci * vy], axis=-1)
+        qx, qy, _ = dead_reckon(px0, py0, psi0, u, v, r, np.minimum(tau, T))
+        dx, dy = self.carry.T
+        c, s = np.cos(psi_n), np.sin(psi_n)
+        pick = lambda new, old: np.where(use, new, old)  # noqa: E731
+        return (pick(qx + ci * dx + si * dy, px), pick(qy - si * dx + ci * dy, py), pick(c * vx + s * vy, u),
+                pick(-s * vx + c * vy, v))  # fmt: skip
+
 
 __all__ = ["twist_arc", "dead_reckon", "leader_from_error", "error_from_leader", "slot_update", "identify_kappa",
-           "growing_gains", "alpha_beta_noise_ratios", "benedict_bordner", "FilterGains", "Estimate", "ScanFilter",
-           "LeaderEstimator", "estimated_observation"]  # fmt: skip
+           "growing_gains", "neighbour_velocity", "alpha_beta_noise_ratios", "benedict_bordner", "FilterGains",
+           "Estimate", "ScanFilter", "LeaderEstimator", "estimated_observation"]  # fmt: skip
