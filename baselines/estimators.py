@@ -83,18 +83,25 @@ uses the observation as it is and this module is not involved.
    were this). Its neighbours are exact under this mode, and they did receive the message it lost. So once the
    held message is older than ``stale_after`` (the longest age a received broadcast reaches before the next one
    arrives: msg_period + packet time + latency, plus STALE_MARGIN_S for the propagation), and while any
-   neighbour is in view, the leader is carried on from its pose dead-reckoned to age ``stale_after`` with the
-   mean earth-frame velocity of the neighbours in view, V_nb = mean_k (v_k_rel + (u_i, v_i)) (entries 21-22 + 6k
-   are a neighbour's velocity minus the follower's, in the follower frame; the follower's own is its body
-   twist, current neglected), integrated in the private frame:
+   neighbour is in view, the leader dead-reckoned under the message's twist is corrected by the velocity its
+   neighbours imply. A neighbour k at its slot moves with the formation: V_k = V_L + omega x (p_k - p_L), the
+   slots turning about the leader at omega = omega_s + (1 - kappa) r = phi_d_rate + r. So
 
-       p_L(now) = p_L(tau = stale_after) + R(-phi_i) D,   D' = R(phi_i) V_nb,   D = 0 at each new message
+       V_nb = mean_k V_k - omega x (mean_k p_k - p_L),    V_k = v_k_rel + (u_i, v_i)
 
-   and the feed-forward twist is V_nb in the estimated leader frame (u, v) with the message's r; the heading is
-   the message's, dead-reckoned over the whole age. The formation moves with its leader, so the neighbours'
-   mean velocity is the leader's in steady flight and a lagged copy of it in a transient, against a message
-   twist that can be seconds out of date (or zero). A row without a neighbour in view, or with a current message,
-   is estimated exactly as without this rule.
+   (entries 19-22 + 6k: a neighbour's position, and its velocity minus the follower's, in the follower frame; the
+   follower's own velocity is its body twist, current neglected; :func:`neighbour_velocity`). Where V_nb differs
+   from the dead-reckoned leader's velocity V_dr = R(psi) (u, v) by more than STALE_GATE_MPS, the difference is
+   integrated in the private frame, and the feed-forward twist is V_nb in the estimated leader frame (with the
+   message's r):
+
+       p_L(now) = p_L(dead-reckoned over tau) + R(-phi_i) D,   D' = R(phi_i) (V_nb - V_dr) where they differ,
+       D = 0 at each new message
+
+   The heading stays the message's, dead-reckoned. Where the two agree (steady flight, a steady turn: there the
+   constant twist is exact, and the omega term keeps the outer and inner slots' speeds, omega rho_d apart, from
+   biasing V_nb) nothing changes; at the start V_dr is 0 and V_nb the formation's run after the leader. A row
+   without a neighbour in view, or with a current message, is estimated exactly as without this rule.
 
 Calls: one per control step (the private clock and own pose advance by control_dt per call), rows in a
 fixed order; the state is per row.
@@ -112,6 +119,7 @@ from auvform_env.perceive import NB0, NBW, growing_gains  # growing_gains: the o
 
 KAPPA_MIN_JUMP = 0.02  # rad: smallest held-heading jump used to identify kappa (float32 rounding -> ~1e-5 error)
 STALE_MARGIN_S = 0.5  # s: beyond the longest age of a received broadcast before a stale one is carried on (5.)
+STALE_GATE_MPS = 0.25  # m/s: the neighbours correct a stale message where they contradict it by more (5.)
 
 
 # ---------------------------------------------------------------------------------------------- pure functions
@@ -136,19 +144,23 @@ def error_from_leader(px, py, psi, phi_d, rho_d, a):
     return px + rho_d * np.cos(beta) - a, py + rho_d * np.sin(beta), wrap_angle(psi)
 
 
-def neighbour_velocity(obs):
-    """The mean earth-frame velocity (vx, vy) of the neighbours in view, in the follower frame, and their count
-    (M,), from layout 2's neighbour block: each neighbour's velocity relative to the follower (entries 21-22 +
-    6k, mask 24 + 6k) plus the follower's own body twist (entries 5-6) (module docstring, 5). (0, 0) where the
-    count is 0."""
+def neighbour_velocity(obs, lx=0.0, ly=0.0, omega=0.0):
+    """The leader's velocity (vx, vy) implied by the neighbours in view, in the follower frame, and their count
+    (M,) (module docstring, 5). Each neighbour's earth-frame velocity is its velocity relative to the follower
+    (layout 2's entries 21-22 + 6k, mask 24 + 6k) plus the follower's own body twist (entries 5-6); a neighbour
+    holding a slot that turns at ``omega`` (rad/s) about the leader's reference point p_L = (lx, ly) moves at
+    V_L + omega x (p_k - p_L), so V_L = mean_k V_k - omega x (mean_k p_k - p_L) (with omega = 0: the neighbours'
+    mean velocity). (0, 0) where the count is 0."""
     M = obs.shape[0]
     K = (obs.shape[1] - NB0) // NBW
     nb = obs[:, NB0 : NB0 + NBW * K].reshape(M, K, NBW)
     seen = nb[:, :, NBW - 1] > 0.5
     n = seen.sum(axis=1)
     w = seen / np.maximum(n, 1)[:, None]
-    vx = np.where(n > 0, (w * nb[:, :, 2]).sum(axis=1) + obs[:, 5], 0.0)
-    vy = np.where(n > 0, (w * nb[:, :, 3]).sum(axis=1) + obs[:, 6], 0.0)
+    mean = lambda q: (w * nb[:, :, q]).sum(axis=1)  # noqa: E731
+    dx, dy = mean(0) - lx, mean(1) - ly
+    vx = np.where(n > 0, mean(2) + obs[:, 5] + omega * dy, 0.0)
+    vy = np.where(n > 0, mean(3) + obs[:, 6] - omega * dx, 0.0)
     return vx, vy, n
 
 
@@ -426,38 +438,42 @@ class LeaderEstimator:
         else:
             psi_p = psi
             u, v, r = obs[:, 8], obs[:, 9], r_obs
-        px0, py0 = px, py
         px, py, psi_n = dead_reckon(px, py, psi_p, u, v, r, tau)
         if self.stale_after is not None and not self.scanner:
-            px, py, u, v = self._carry_on(obs, ok, tau, px0, py0, psi_p, psi_n, u, v, r, px, py)
+            px, py, u, v = self._carry_on(obs, ok, tau, u, v, r, psi_n, px, py)
         phi_d, rate = slot_update(phi_d, rate, self.kappa, wrap_angle(psi_n - psi), r, r_obs)
         ex, ey, ephi = error_from_leader(px, py, psi_n, phi_d, rho_d, a)
         psi_n = wrap_angle(psi_n)
         return Estimate(ex, ey, ephi, psi_n, phi_d, u, v, r, rate, rho_d, ~ok)
 
-    def _carry_on(self, obs, ok, tau, px0, py0, psi0, psi_n, u, v, r, px, py):
-        """Module docstring, 5: rows holding a message older than ``stale_after`` with a neighbour in view get the
-        leader position dead-reckoned (from the held p_L = (px0, py0), heading psi0, twist (u, v, r)) to age
-        ``stale_after`` plus the neighbours' displacement since, and the neighbours' velocity as the leader's
-        (u, v) in its frame (heading psi_n); every other row keeps (px, py, u, v)."""
+    def _carry_on(self, obs, ok, tau, u, v, r, psi_n, px, py):
+        """Module docstring, 5: (px, py, u, v) of rows holding a message older than ``stale_after``, the held
+        leader dead-reckoned to the present (position (px, py), heading psi_n, the message's twist (u, v, r)),
+        corrected by D, the integral of the neighbours' velocity V_nb less the dead-reckoned one over the steps
+        where they differ by more than STALE_GATE_MPS; at those steps (u, v) is V_nb in the leader frame. Every
+        other row keeps (px, py, u, v) as they are."""
         T, dt = self.stale_after, self.dt
         sent = self.t - tau
         self.carry[~(np.abs(sent - self.carry_sent) < 0.5 * dt)] = 0.0  # a new message (or the first)
         self.carry_sent = sent
-        vx, vy, n = neighbour_velocity(obs)
-        use = ok & (tau > T) & (n > 0)
-        if not use.any():
+        stale = ok & (tau > T)
+        if not stale.any():
             return px, py, u, v
         ci, si = np.cos(self.own[:, 2]), np.sin(self.own[:, 2])
-        # the velocity held over the last period, or over the part of it past the stale age
-        w = np.where(use, np.minimum(dt, tau - T), 0.0)[:, None]
-        self.carry += w * np.stack([ci * vx - si * vy, si * vx + ci * vy], axis=-1)
-        qx, qy, _ = dead_reckon(px0, py0, psi0, u, v, r, np.minimum(tau, T))
-        dx, dy = self.carry.T
         c, s = np.cos(psi_n), np.sin(psi_n)
-        pick = lambda new, old: np.where(use, new, old)  # noqa: E731
-        return (pick(qx + ci * dx + si * dy, px), pick(qy - si * dx + ci * dy, py), pick(c * vx + s * vy, u),
-                pick(-s * vx + c * vy, v))  # fmt: skip
+        here = lambda: (px + ci * self.carry[:, 0] + si * self.carry[:, 1],  # noqa: E731
+                        py - si * self.carry[:, 0] + ci * self.carry[:, 1])  # fmt: skip
+        # the slots turn at omega_s + (1 - kappa) r = phi_d_rate + r about the leader (the env's phi_d_rate, with
+        # the message's r: slot_update leaves it as it is under "acoustic")
+        vx, vy, n = neighbour_velocity(obs, *here(), r + obs[:, 14])
+        dvx, dvy = vx - (c * u - s * v), vy - (s * u + c * v)  # V_nb less the dead-reckoned velocity
+        use = stale & (n > 0) & (np.hypot(dvx, dvy) > STALE_GATE_MPS)
+        # over the last period, or the part of it past the stale age
+        w = np.where(use, np.minimum(dt, tau - T), 0.0)[:, None]
+        self.carry += w * np.stack([ci * dvx - si * dvy, si * dvx + ci * dvy], axis=-1)
+        lx, ly = here()
+        return (np.where(stale, lx, px), np.where(stale, ly, py), np.where(use, c * vx + s * vy, u),
+                np.where(use, -s * vx + c * vy, v))  # fmt: skip
 
 
 __all__ = ["twist_arc", "dead_reckon", "leader_from_error", "error_from_leader", "slot_update", "identify_kappa",

@@ -397,3 +397,126 @@ def test_reset_and_a_new_batch_size_clear_the_state():
     single = LyapunovFollower("paper", config=env.config)
     ref = np.array([single.command(o[:1]) for o in b])
     assert np.array_equal(np.array([used.command(o[:1]) for o in b]), ref)
+
+
+# ----------------------------------------------------------------------------- a stale message (module docstring 5)
+def _stale_stream(M, steps, nb_vel, mask, new_at=None, T=3.5):
+    """A follower at rest holds the message of a leader at rest sent at t = 0 (no newer one until ``new_at`` s,
+    then a fresh one: the leader at rest 4 m further on); its neighbours in view (mask (M, K)) move at nb_vel
+    (M, K, 2) in its frame. Yields (time, obs (M, 19 + 6 K))."""
+    rng = np.random.default_rng(11)
+    leader, fol = _poses(rng, M)
+    sl = np.c_[rng.uniform(1, 4, M), rng.uniform(-3, 3, M), np.zeros(M), np.zeros(M)]
+    ok = np.ones(M, dtype=bool)
+    K = mask.shape[1]
+    for k in range(steps):
+        t = k * DT
+        held, age = leader, t
+        if new_at is not None and t >= new_at:
+            held, age = leader + np.array([4.0, 0.0, 0.0]), t - new_at
+        ob = _obs_row(held, np.zeros((M, 3)), ok, ok, fol, np.zeros((M, 3)), sl, t, age, age)
+        nb = np.zeros((M, K, 6))
+        nb[:, :, 0] = np.where(mask, 2.0 + k * DT * nb_vel[:, :, 0], 0.0)
+        nb[:, :, 2:4] = np.where(mask[:, :, None], nb_vel, 0.0)
+        nb[:, :, 5] = mask
+        yield t, np.c_[ob, nb.reshape(M, 6 * K)]
+
+
+def test_neighbour_velocity_is_the_mean_over_those_in_view_plus_the_own_twist():
+    rng = np.random.default_rng(2)
+    M, K = 40, 3
+    ob = np.zeros((M, 19 + 6 * K))
+    ob[:, 5:7] = rng.uniform(-1, 1, (M, 2))
+    nb = rng.uniform(-2, 2, (M, K, 6))
+    nb[:, :, 5] = rng.random((M, K)) < 0.5
+    ob[:, 19:] = nb.reshape(M, -1)
+    vx, vy, n = E.neighbour_velocity(ob)
+    for i in range(M):
+        seen = nb[i, :, 5] > 0.5
+        assert n[i] == seen.sum()
+        want = nb[i, seen, 2:4].mean(axis=0) + ob[i, 5:7] if seen.any() else np.zeros(2)
+        np.testing.assert_allclose([vx[i], vy[i]], want, atol=1e-12)
+    assert (n == 0).any() and (n == K).any()  # the draw holds both ends
+
+
+def test_neighbour_velocity_removes_the_turn_of_slots_about_the_leader():
+    """Neighbours holding slots of a formation turning at omega about the leader at p_L move at V_L + omega x
+    (p_k - p_L): the leader's V_L comes back exactly, whatever the slots (on a circle the mean alone is off)."""
+    rng = np.random.default_rng(6)
+    M, K = 30, 3
+    lead, VL, om = rng.uniform(-5, 5, (M, 2)), rng.uniform(-2, 2, (M, 2)), rng.uniform(-0.5, 0.5, M)
+    own = rng.uniform(-1, 1, (M, 2))
+    p = rng.uniform(-8, 8, (M, K, 2))
+    vk = VL[:, None, :] + om[:, None, None] * np.stack([-(p[..., 1] - lead[:, 1:2]), p[..., 0] - lead[:, 0:1]], -1)
+    nb = np.zeros((M, K, 6))
+    nb[..., 0:2], nb[..., 2:4], nb[..., 5] = p, vk - own[:, None, :], 1.0
+    nb[:M // 2, 2, :] = 0.0  # one neighbour out of view in half the rows
+    ob = np.zeros((M, 19 + 6 * K))
+    ob[:, 5:7], ob[:, 19:] = own, nb.reshape(M, -1)
+    vx, vy, n = E.neighbour_velocity(ob, lead[:, 0], lead[:, 1], om)
+    np.testing.assert_allclose(np.c_[vx, vy], VL, atol=1e-12)
+    assert (n[: M // 2] == 2).all() and (n[M // 2 :] == 3).all()
+    mx, my, _ = E.neighbour_velocity(ob)  # without the turn: the mean, off by omega x (mean p_k - p_L)
+    assert np.abs(np.c_[mx, my] - VL).max() > 0.5
+
+
+def test_a_stale_message_is_carried_on_with_the_neighbours_velocity():
+    M, K, T = 5, 2, 3.5
+    rng = np.random.default_rng(3)
+    vel = (rng.uniform(0.5, 1.5, (M, 1, 2)) * rng.choice([-1.0, 1.0], (M, 1, 2))).repeat(K, axis=1)
+    mask = np.ones((M, K), dtype=bool)
+    mask[:, 1] = [True, False, True, False, True]  # the mean over those in view: one or two, same velocity
+    vel[:, 1] += np.where(mask[:, 1:], 0.0, 9.0)  # a neighbour out of view must not count
+    stale, plain = E.LeaderEstimator(DT, A, scanner=False, stale_after=T), E.LeaderEstimator(DT, A, scanner=False)
+    seen_stale = False
+    for t, ob in _stale_stream(M, 300, vel, mask):
+        a, b = stale(ob), plain(ob)
+        if t <= T:  # a message no older than stale_after: the estimate is the one without the rule, bit for bit
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y)
+            continue
+        seen_stale = True
+        # the held leader (at rest) plus the neighbours' displacement since age T, in the follower's frame
+        px, py = E.leader_from_error(a.ex, a.ey, a.phi_d + a.psi, a.rho_d, A)
+        qx, qy = E.leader_from_error(b.ex, b.ey, b.phi_d + b.psi, b.rho_d, A)
+        np.testing.assert_allclose(px - qx, vel[:, 0, 0] * (t - T), atol=1e-9)
+        np.testing.assert_allclose(py - qy, vel[:, 0, 1] * (t - T), atol=1e-9)
+        c, s = np.cos(a.psi), np.sin(a.psi)  # the feed-forward: the neighbours' velocity in the leader frame
+        np.testing.assert_allclose(a.u, c * vel[:, 0, 0] + s * vel[:, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(a.v, -s * vel[:, 0, 0] + c * vel[:, 0, 1], atol=1e-12)
+        np.testing.assert_array_equal(a.r, b.r)
+        np.testing.assert_array_equal(a.psi, b.psi)
+    assert seen_stale
+
+
+def test_a_stale_message_without_neighbours_or_a_fresh_one_is_estimated_as_before():
+    """No neighbour in view, neighbours that agree with the dead-reckoned leader (within STALE_GATE_MPS), and,
+    after a correction, a new message: the estimate without the rule, bit for bit."""
+    M, K, T = 4, 3, 3.5
+    ones, agree = np.ones((M, K), dtype=bool), np.full((M, K, 2), 0.6 * E.STALE_GATE_MPS / np.sqrt(2.0))
+    cases = ((np.full((M, K, 2), 0.7), ~ones, None), (agree, ones, None), (np.full((M, K, 2), 0.7), ones, 4.5))
+    for vel, mask, new_at in cases:
+        stale, plain = E.LeaderEstimator(DT, A, scanner=False, stale_after=T), E.LeaderEstimator(DT, A, False)
+        moved = False
+        for t, ob in _stale_stream(M, 400, vel, mask, new_at=new_at):
+            a, b = stale(ob), plain(ob)
+            same = all(np.array_equal(x, y) for x, y in zip(a, b))
+            if new_at is not None and T < t < new_at:
+                moved = moved or not same  # carried on while stale ...
+            else:
+                assert same, t  # ... and exactly the old estimate again from the new message on
+        assert moved == (new_at is not None)
+
+
+def test_stale_age_is_set_under_acoustic_alone():
+    from baselines.brains import leader_estimator, stale_age
+
+    assert stale_age(SensingSpec()) is None
+    for mode in ("scanner", "scanner+acoustic"):
+        assert stale_age(SensingSpec.from_options(mode)) is None
+    assert stale_age(SensingSpec.from_options("acoustic")) == pytest.approx(2.0 + 1.0 + E.STALE_MARGIN_S)
+    slow = SensingSpec.from_options({"mode": "acoustic", "acoustic": {"latency_s": 2.0, "msg_period_s": 4.0}})
+    assert stale_age(slow) == pytest.approx(4.0 + 1.0 + 2.0 + E.STALE_MARGIN_S)
+    assert leader_estimator(EnvConfig(sensing="acoustic"), A).stale_after == pytest.approx(3.5)
+    with pytest.raises(ValueError, match="stale_after"):
+        E.LeaderEstimator(DT, A, scanner=False, stale_after=-1.0)
