@@ -118,7 +118,7 @@ from auvform_env.dynamics import twist_arc, wrap_angle  # twist_arc: the one cop
 from auvform_env.perceive import NB0, NBW, growing_gains  # growing_gains: the one copy; re-exported here
 
 KAPPA_MIN_JUMP = 0.02  # rad: smallest held-heading jump used to identify kappa (float32 rounding -> ~1e-5 error)
-STALE_MARGIN_S = 0.5  # s: beyond the longest age of a received broadcast before a stale one is carried on (5.)
+STALE_MARGIN_S = 0.5  # s: beyond the longest age of a received broadcast before a stale one is corrected (5.)
 STALE_GATE_MPS = 0.25  # m/s: the neighbours correct a stale message where they contradict it by more (5.)
 
 
@@ -349,7 +349,7 @@ class LeaderEstimator:
     with them (default); False keeps the filter's twist under "scanner+acoustic" (measured with the three-input
     law, realistic limits, seeds 0-2: steady RMS 0.16 against 0.15 m on F1, 0.30 against 0.33 m on F4: the
     1-3 s old message loses to 5 Hz scans on F4's sharper turns, wins on F1). ``stale_after`` (s, without the
-    scanner only): the age beyond which a held message is carried on with the neighbours' velocity (module
+    scanner only): the age beyond which a held message is corrected by the neighbours' velocity (module
     docstring, 5); None never does. Rows are re-initialised by :meth:`reset` and when M changes.
     """
 
@@ -379,7 +379,7 @@ class LeaderEstimator:
         self.prev_phi_d = np.zeros(M)
         self.kappa = np.zeros(M)
         self.filter = ScanFilter(M, self.gains) if self.scanner else None
-        self.carry = np.zeros((M, 2))  # D of module docstring 5: the neighbours' displacement (private frame)
+        self.carry = np.zeros((M, 2))  # D of module docstring 5: the neighbours' correction (private frame)
         self.carry_sent = np.full(M, np.nan)  # send time (private clock) of the message D belongs to
 
     def __call__(self, obs) -> Estimate:
