@@ -278,18 +278,20 @@ def _actor_layers(policy):
     return ws, bs, acts
 
 
-def residual_action(base, policy_action, scale, obs=None, gate_m=0.0):
+def residual_action(base, policy_action, scale, obs=None, gate_m=0.0, margin_m=0.0):
     """The residual controller's action: clip(base + g * scale * clip(policy_action, -1, 1), -1, 1).
 
-    ``gate_m`` > 0 makes the correction vanish on the formation: g = tanh(|e_xy| / gate_m) per
-    follower (e_xy = observation indices 0-1), so at zero error the action is the Lyapunov law's
+    ``gate_m`` > 0 makes the correction vanish on the formation: g = tanh(max(|e_xy| - margin_m, 0) / gate_m)
+    per follower (e_xy = observation indices 0-1), so at zero error the action is the Lyapunov law's
     and its certificate holds locally, while large errors (disturbances, model error) get the full
-    learned correction. ``gate_m`` = 0 is the ungated residual (g = 1).
+    learned correction. ``gate_m`` = 0 is the ungated residual (g = 1). ``margin_m`` (m) > 0 keeps the
+    correction off while the error is within it: an ideal-trained residual under sensing, whose error is an
+    estimate (:meth:`NumpyPolicy.estimating`); 0, the training's gate, is g = tanh(|e_xy| / gate_m) bit for bit.
     """
     corr = scale * np.clip(np.asarray(policy_action, float), -1.0, 1.0)
     if gate_m > 0 and obs is not None:
         e = np.hypot(np.asarray(obs, float)[..., 0], np.asarray(obs, float)[..., 1])
-        corr = corr * np.tanh(e / gate_m)[..., None]
+        corr = corr * np.tanh(np.maximum(e - margin_m, 0.0) / gate_m)[..., None]
     return np.clip(base + corr, -1.0, 1.0).astype(np.float32)
 
 
@@ -441,6 +443,7 @@ class NumpyPolicy:
         self.residual = bool(meta.get("residual", False))
         self.residual_scale = float(meta.get("residual_scale", 0.0))
         self.residual_gate = float(meta.get("residual_gate_m", 0.0))
+        self.gate_margin = 0.0  # m: residual_action's margin_m; estimating() sets it
         self.action_mode = meta.get("action_mode", "velocity")
         self.control_dt = float(meta.get("control_dt", 0.02))
         self.action_repeat = int(meta.get("action_repeat", 1))
@@ -547,6 +550,7 @@ class NumpyPolicy:
         self.config = config
         self.layout = self._env_layout()  # a policy bound again after estimating() reads its own layout again
         self.estimated, self._estimator = False, None
+        self.gate_margin = 0.0
         if self.residual:
             self._set_baseline(config)
         if self.trained_input == "estimated" and config.sensing.mode != "ideal":
@@ -583,7 +587,17 @@ class NumpyPolicy:
         follower-steps, in start transients, and move no cell's mean by more than 4e-4 relative). Under sensing
         it holds on about 10 % of follower-steps under "acoustic". Training does not apply it (the sb3 and
         RLlib wrappers add the correction everywhere): a residual trained under sensing runs here under a rule
-        its training did not have. Returns self, bound to the layout-2 config.
+        its training did not have.
+
+        A gated residual's gate is moved out by its own width here (``gate_margin`` = ``residual_gate_m``;
+        :func:`residual_action`'s ``margin_m``): g = tanh(max(|e| - g_m, 0) / g_m) on the estimated error. In
+        training the error was the truth and the gate shut on the formation; under sensing the estimated error
+        of a follower on its slot is the estimate's noise, of the gate's order (the scanner's 5 deg heading noise
+        moves a slot 3.5 m off by 0.3 m), and held the gate half open, adding corrections the network learned for
+        metres of true error. Measured under scanner+acoustic (residual+cbf, seeds 0-9; session 19,
+        docs/results/targets/README.md): F4@none +6.9 % -> +0.7 % over the law, sine@realistic +6.2 -> +1.9 %,
+        random-3 +12.9 -> +12.5 %. One value was tried (the gate's own width), not swept. Returns self, bound to
+        the layout-2 config.
         """
         import dataclasses
 
@@ -598,6 +612,7 @@ class NumpyPolicy:
         self.layout = lay
         self.check_compatible(cfg, allow_sensing_mismatch=True)
         self._read_estimate(cfg)
+        self.gate_margin = self.residual_gate
         return self
 
     def _network_input(self, obs, est):
@@ -653,7 +668,7 @@ class NumpyPolicy:
             if self.estimated:  # under sensing: no correction outside the training envelope (estimating())
                 a = np.where(outside_envelope(x, self.obs_mean, self.obs_var, self.obs_eps, self.obs_clip)[:, None],
                              0.0, a)  # fmt: skip
-            a = residual_action(base, a, self.residual_scale, x, self.residual_gate)
+            a = residual_action(base, a, self.residual_scale, x, self.residual_gate, self.gate_margin)
         if self.estimated:
             a = np.where(est.hold[:, None], 0.0, a)  # no leader pose yet: stop and wait, as the law does
         return a.astype(np.float32)

@@ -87,7 +87,8 @@ def test_under_sensing_the_network_reads_the_estimate(path):
         if net.residual:
             out = outside_envelope(x, net.obs_mean, net.obs_var, net.obs_eps, net.obs_clip)
             n_outside += int(out.sum())
-            want = residual_action(base, np.where(out[:, None], 0.0, held), net.residual_scale, x, net.residual_gate)
+            want = residual_action(base, np.where(out[:, None], 0.0, held), net.residual_scale, x, net.residual_gate,
+                                   margin_m=net.residual_gate)  # fmt: skip
         want = np.where(est.hold[:, None], 0.0, want).astype(np.float32)
         np.testing.assert_array_equal(a, want)
     if net.residual:  # the start transient leaves the envelope: both branches of the rule were compared
@@ -119,15 +120,17 @@ def test_outside_envelope_is_the_normaliser_clip_on_the_own_state():
 
 def test_under_sensing_a_residual_outside_its_envelope_is_the_law_and_under_ideal_it_is_not():
     """The rule of ``NumpyPolicy.estimating``: with the leader estimate put far from the follower (rows 1, 3:
-    e_x 30 standard deviations out), the residual's action is the law's exactly; inside it (rows 0, 2) the
-    correction is added. Under ideal sensing the same policy keeps its correction everywhere."""
+    e_x 30 standard deviations out), the residual's action is the law's exactly; inside it (rows 0, 2, 1 m out)
+    the correction is added. Under ideal sensing the same policy keeps its correction everywhere."""
     pol = load_policy(RESIDUAL, EnvConfig(sensing="acoustic"))
     assert pol.estimated and pol.residual
     obs = np.repeat(_rollout_obs("acoustic", steps=150)[-1][:1], 4, axis=0)  # 3 s in: a message was received
     law = LyapunovFollower("three-input", config=pol.config)
     base, est = law.act_and_estimate(obs)
     assert not est.hold.any()
-    far = est._replace(ex=est.ex + np.array([0.0, 30.0, 0.0, 30.0]) * np.sqrt(pol.obs_var[0]))
+    sd = np.sqrt(pol.obs_var[0])
+    assert 1.0 < 10 * sd  # rows 0, 2: 1 m out, beyond the gate's margin, within the envelope
+    far = est._replace(ex=est.ex + np.array([1.0, 30.0 * sd, 1.0, 30.0 * sd]))
     x = estimated_observation(obs, far)
     out = outside_envelope(x, pol.obs_mean, pol.obs_var, pol.obs_eps, pol.obs_clip)
     np.testing.assert_array_equal(out, [False, True, False, True])
@@ -138,7 +141,7 @@ def test_under_sensing_a_residual_outside_its_envelope_is_the_law_and_under_idea
     net = NumpyPolicy.load(RESIDUAL)
     learned = net.policy_action(net.normalize(x))
     np.testing.assert_array_equal(a[1::2], base[1::2].astype(np.float32))
-    want = residual_action(base, learned, net.residual_scale, x, net.residual_gate)
+    want = residual_action(base, learned, net.residual_scale, x, net.residual_gate, margin_m=net.residual_gate)
     np.testing.assert_array_equal(a[::2], want[::2])
     assert np.abs(a[::2] - base[::2]).max() > 1e-3  # inside, the correction is there
     # ideal sensing: the same far rows keep the learned correction
@@ -225,3 +228,34 @@ def test_under_acoustic_the_shipped_residual_follows_the_law_after_a_message_jum
     assert 1.0 < law < 3.0, law  # the law itself is metres off: the leader is known by modem only
     for c in ("residual+cbf", "residual"):
         assert got[c]["steady_rms_m"] <= 1.1 * law, (c, got[c]["steady_rms_m"], law)
+
+
+def test_residual_gate_margin_keeps_the_law_within_it_and_is_the_training_gate_at_zero():
+    """residual_action's margin_m: the law's action exactly while |e_xy| <= margin, tanh((|e| - margin) / gate)
+    of the correction beyond it; margin 0 is the training's tanh(|e| / gate) bit for bit."""
+    rng = np.random.default_rng(4)
+    base = rng.uniform(-0.5, 0.5, (6, 3))
+    learned = rng.uniform(-1, 1, (6, 3))
+    obs = np.zeros((6, 15))
+    obs[:, 0] = [0.0, 0.1, 0.29, 0.31, 0.8, 3.0]
+    obs[:, 1] = [0.0, -0.1, 0.05, 0.0, 0.2, 0.0]
+    e = np.hypot(obs[:, 0], obs[:, 1])
+    a = residual_action(base, learned, 0.7, obs, gate_m=0.3, margin_m=0.3)
+    inside = e <= 0.3
+    np.testing.assert_array_equal(a[inside], base[inside].astype(np.float32))
+    g = np.tanh((e[~inside] - 0.3) / 0.3)[:, None]
+    np.testing.assert_allclose(a[~inside], np.clip(base[~inside] + g * 0.7 * learned[~inside], -1, 1), atol=1e-6)
+    assert np.abs(a[~inside] - base[~inside]).max() > 0.1
+    old = np.clip(base + 0.7 * learned * np.tanh(e / 0.3)[:, None], -1, 1).astype(np.float32)
+    np.testing.assert_array_equal(residual_action(base, learned, 0.7, obs, gate_m=0.3), old)
+    np.testing.assert_array_equal(residual_action(base, learned, 0.7, obs, gate_m=0.3, margin_m=0.0), old)
+
+
+def test_the_gate_margin_is_set_under_sensing_alone():
+    """estimating() moves an ideal-trained residual's gate out by its width; ideal sensing, and bind() again,
+    keep the training's gate."""
+    pol = load_policy(RESIDUAL, EnvConfig(sensing="scanner+acoustic"))
+    assert pol.estimated and pol.residual_gate > 0 and pol.gate_margin == pol.residual_gate
+    assert load_policy(RESIDUAL, EnvConfig(obs_layout=1)).gate_margin == 0.0
+    assert load_policy(RESIDUAL, EnvConfig(sensing="scanner"), policy_input="raw").gate_margin == 0.0
+    assert pol.bind(EnvConfig(obs_layout=1)).gate_margin == 0.0
