@@ -596,8 +596,9 @@ class NumpyPolicy:
         moves a slot 3.5 m off by 0.3 m), and held the gate half open, adding corrections the network learned for
         metres of true error. Measured under scanner+acoustic (residual+cbf, seeds 0-9; session 19,
         docs/results/targets/README.md): F4@none +6.9 % -> +0.7 % over the law, sine@realistic +6.2 -> +1.9 %,
-        random-3 +12.9 -> +12.5 %. One value was tried (the gate's own width), not swept. Returns self, bound to
-        the layout-2 config.
+        random-3 +12.9 -> +12.5 %; under both scanner modes uncertainty@realistic seed 8 now collides in the
+        16x-mass window, a cell where the filtered law collides in 2 of 20 unseen seeds. One value was tried (the
+        gate's own width), not swept. Returns self, bound to the layout-2 config.
         """
         import dataclasses
 
