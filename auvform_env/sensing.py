@@ -562,75 +562,77 @@ def _scan_follower(b, j, n, K, tb, xl, yl, pl, y, g, P, st, out):
             out.nbr_id[b, j, sl] = -1
 
 
-@inlined
-def _modem_step(b, tb, n, M, y, P, st, nz, out):
-    """The acoustic modem of env b at tb: deliver what is due (the newest send time wins), broadcast when a
-    period has passed (each follower's copy lost with its channel's probability, or beyond range, or with its
-    in-flight ring full), then the held messages' ages."""
-    xl, yl = y[b, 0], y[b, 1]
-    for j in range(n):  # deliver what is due (the newest send time wins)
-        for m in range(M):
-            if st.fl_arr[b, j, m] <= tb + TIME_TOL:
-                st.fl_arr[b, j, m] = np.inf
-                st.n_recv[b, j] += 1
-                if not out.have_msg[b, j] or st.fl_sent[b, j, m] > out.msg_sent_t[b, j]:
-                    out.have_msg[b, j] = True
-                    out.msg_sent_t[b, j] = st.fl_sent[b, j, m]
-                    for q in range(6):
-                        out.msg[b, j, q] = st.fl_msg[b, j, m, q]
-    if tb >= st.t0[b] + st.n_sends[b] * P.msg_period - TIME_TOL:
-        row = nz.msg_cur[b]
-        nz.msg_cur[b] = row + 1
-        while st.t0[b] + st.n_sends[b] * P.msg_period <= tb + TIME_TOL:
-            st.n_sends[b] += 1
-        for j in range(n):
-            o = 6 + 6 * j
-            st.n_sent[b, j] += 1
-            u_tr, u_loss = nz.uniform[b, row, 2 * j], nz.uniform[b, row, 2 * j + 1]
-            if P.burst_on:
-                if st.bad[b, j]:
-                    st.bad[b, j] = not (u_tr < P.p_bg)
-                else:
-                    st.bad[b, j] = u_tr < P.p_gb
-                p_loss = P.loss_bad if st.bad[b, j] else P.loss_good
-            else:
-                p_loss = P.loss
-            d = np.sqrt((y[b, o] - xl) ** 2 + (y[b, o + 1] - yl) ** 2)
-            if u_loss < p_loss or not (d <= P.ac_range):
-                st.n_lost[b, j] += 1
-                continue
-            free = -1
-            for m in range(M):
-                if st.fl_arr[b, j, m] == np.inf:
-                    free = m
-                    break
-            if free < 0:
-                st.n_lost[b, j] += 1
-                st.n_full[b, j] += 1
-                continue
-            st.fl_arr[b, j, free] = tb + d / P.sound_speed + P.packet_s
-            st.fl_sent[b, j, free] = tb
-            for q in range(6):
-                st.fl_msg[b, j, free, q] = y[b, q]
-    for j in range(n):
-        out.msg_age[b, j] = tb - out.msg_sent_t[b, j] if out.have_msg[b, j] else 0.0
-
-
 @jitable
-def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
-    """One control step of the sensors of envs[lo:hi] (a compiled function of its own, called once per thread's
-    chunk: numba's parfor pass takes forever over this body inside a prange loop, and one call per env costs
-    more than the work, by the reference counting of the ~30 arrays of the records)."""
+def _modem_envs(envs, lo, hi, t, y, P, st, nz, out):
+    """The acoustic modem of envs[lo:hi] at their times t: deliver what is due (the newest send time wins),
+    broadcast when a period has passed (each follower's copy lost with its channel's probability, or beyond
+    range, or with its in-flight ring full), then the held messages' ages. The env loop is inside: called per
+    env as an inlined helper with the four records, this body cost 0.55 us per env and step, at any N (numba
+    counts a reference for every record field the inlined call binds, and over this body's branches its pruning
+    pass cannot remove them), against 0.06 us so."""
     n = y.shape[1] // 6 - 1
-    K = out.nbr.shape[2]
     M = st.fl_arr.shape[2]
     for i in range(lo, hi):
         b = envs[i]
         tb = t[b]
-        if reset:
-            _reset_sensors(b, tb, n, K, M, y, P, st, nz, out)
-        # ------------------------------------------------------------ scanner
-        if P.scan_on and tb >= st.t0[b] + st.n_scans[b] * P.scan_period - TIME_TOL:
+        xl, yl = y[b, 0], y[b, 1]
+        for j in range(n):  # deliver what is due (the newest send time wins)
+            for m in range(M):
+                if st.fl_arr[b, j, m] <= tb + TIME_TOL:
+                    st.fl_arr[b, j, m] = np.inf
+                    st.n_recv[b, j] += 1
+                    if not out.have_msg[b, j] or st.fl_sent[b, j, m] > out.msg_sent_t[b, j]:
+                        out.have_msg[b, j] = True
+                        out.msg_sent_t[b, j] = st.fl_sent[b, j, m]
+                        for q in range(6):
+                            out.msg[b, j, q] = st.fl_msg[b, j, m, q]
+        if tb >= st.t0[b] + st.n_sends[b] * P.msg_period - TIME_TOL:
+            row = nz.msg_cur[b]
+            nz.msg_cur[b] = row + 1
+            while st.t0[b] + st.n_sends[b] * P.msg_period <= tb + TIME_TOL:
+                st.n_sends[b] += 1
+            for j in range(n):
+                o = 6 + 6 * j
+                st.n_sent[b, j] += 1
+                u_tr, u_loss = nz.uniform[b, row, 2 * j], nz.uniform[b, row, 2 * j + 1]
+                if P.burst_on:
+                    if st.bad[b, j]:
+                        st.bad[b, j] = not (u_tr < P.p_bg)
+                    else:
+                        st.bad[b, j] = u_tr < P.p_gb
+                    p_loss = P.loss_bad if st.bad[b, j] else P.loss_good
+                else:
+                    p_loss = P.loss
+                d = np.sqrt((y[b, o] - xl) ** 2 + (y[b, o + 1] - yl) ** 2)
+                if u_loss < p_loss or not (d <= P.ac_range):
+                    st.n_lost[b, j] += 1
+                    continue
+                free = -1
+                for m in range(M):
+                    if st.fl_arr[b, j, m] == np.inf:
+                        free = m
+                        break
+                if free < 0:
+                    st.n_lost[b, j] += 1
+                    st.n_full[b, j] += 1
+                    continue
+                st.fl_arr[b, j, free] = tb + d / P.sound_speed + P.packet_s
+                st.fl_sent[b, j, free] = tb
+                for q in range(6):
+                    st.fl_msg[b, j, free, q] = y[b, q]
+        for j in range(n):
+            out.msg_age[b, j] = tb - out.msg_sent_t[b, j] if out.have_msg[b, j] else 0.0
+
+
+@jitable
+def _scan_envs(envs, lo, hi, t, y, P, st, nz, out):
+    """The scans due in envs[lo:hi] at their times t (:func:`_scan_follower`)."""
+    n = y.shape[1] // 6 - 1
+    K = out.nbr.shape[2]
+    for i in range(lo, hi):
+        b = envs[i]
+        tb = t[b]
+        if tb >= st.t0[b] + st.n_scans[b] * P.scan_period - TIME_TOL:
             row = nz.scan_cur[b]
             nz.scan_cur[b] = row + 1
             while st.t0[b] + st.n_scans[b] * P.scan_period <= tb + TIME_TOL:
@@ -639,9 +641,31 @@ def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
             xl, yl, pl = y[b, 0], y[b, 1], y[b, 2]
             for j in range(n):
                 _scan_follower(b, j, n, K, tb, xl, yl, pl, y, g, P, st, out)
-        # ------------------------------------------------------------ acoustic modem
-        if P.ac_on:
-            _modem_step(b, tb, n, M, y, P, st, nz, out)
+
+
+@jitable
+def _reset_envs(envs, lo, hi, t, y, P, st, nz, out):
+    """Start envs[lo:hi] over at their times t (:func:`_reset_sensors`)."""
+    n = y.shape[1] // 6 - 1
+    K = out.nbr.shape[2]
+    M = st.fl_arr.shape[2]
+    for i in range(lo, hi):
+        b = envs[i]
+        _reset_sensors(b, t[b], n, K, M, y, P, st, nz, out)
+
+
+@jitable
+def run_sensors(envs, lo, hi, t, y, reset, P, st, nz, out):
+    """One control step of the sensors of envs[lo:hi] (a compiled function of its own, called once per thread's
+    chunk: numba's parfor pass takes forever over this body inside a prange loop, and one call per env costs
+    more than the work, by the reference counting of the ~30 arrays of the records). Each stage runs over the
+    envs in turn (reset, scanner, modem): an env's own order is that of one pass, and envs share nothing."""
+    if reset:
+        _reset_envs(envs, lo, hi, t, y, P, st, nz, out)
+    if P.scan_on:
+        _scan_envs(envs, lo, hi, t, y, P, st, nz, out)
+    if P.ac_on:
+        _modem_envs(envs, lo, hi, t, y, P, st, nz, out)
 
 
 def _step_sensing(t, y, envs, reset, P, st, nz, out, n_chunks):
