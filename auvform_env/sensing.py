@@ -566,10 +566,10 @@ def _scan_follower(b, j, n, K, tb, xl, yl, pl, y, g, P, st, out):
 def _modem_envs(envs, lo, hi, t, y, P, st, nz, out):
     """The acoustic modem of envs[lo:hi] at their times t: deliver what is due (the newest send time wins),
     broadcast when a period has passed (each follower's copy lost with its channel's probability, or beyond
-    range, or with its in-flight ring full), then the held messages' ages. The env loop is inside: called per
-    env as an inlined helper with the four records, this body cost 0.55 us per env and step, at any N (numba
+    range, or with its in-flight ring full), then the held messages' ages. The env loop is inside because, called
+    per env as an inlined helper with the four records, this body cost 0.55 us per env and step at any N: numba
     counts a reference for every record field the inlined call binds, and over this body's branches its pruning
-    pass cannot remove them), against 0.06 us so."""
+    pass cannot remove them. With the loop inside it costs 0.05 us."""
     n = y.shape[1] // 6 - 1
     M = st.fl_arr.shape[2]
     for i in range(lo, hi):
